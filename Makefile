@@ -1,0 +1,38 @@
+# The two README commands: `make demo` (the main job) and `make test` (the test suite).
+# Both bootstrap .venv/ (pinned requirements.txt) when it is absent or stale.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
+export TORCHINDUCTOR_CACHE_DIR ?= $(CURDIR)/.cache/inductor
+export TORCH_HOME ?= $(CURDIR)/.cache/torch
+export PYTHONUNBUFFERED := 1
+
+.PHONY: demo test venv sample bench clean
+
+venv: $(STAMP)
+
+$(STAMP): requirements.txt setup.py setup.cfg
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -r requirements.txt
+	$(PY) -m pip install -q --no-deps --no-build-isolation -e .
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(PY) launch_scripts/main_job.py --bags bags --runs runs
+
+test: $(STAMP)
+	$(PY) -m pytest -q --timeout=600 test
+
+# Regenerate the committed sample bags in bags/ (see README).
+sample: $(STAMP)
+	rm -rf .cache/sample && $(VENV)/bin/icdc synth --preset sample --seed 0 --out .cache/sample
+	rm -rf bags && mkdir -p bags && cp -r .cache/sample/bags/* bags/
+
+bench: $(STAMP)
+	for b in bench/bench_*.py; do $(PY) $$b || exit 1; done
+
+clean:
+	rm -rf runs build install log .pytest_cache

@@ -1,0 +1,61 @@
+"""The ``icdc`` command line: one verb per pipeline stage (DESIGN §10).
+
+Each verb lives in its stage's module, which exposes ``add_arguments(parser)`` and
+``run(args) -> int``; this file only maps verb names to modules and imports them lazily, so
+``icdc --help`` is fast and a verb's heavy dependencies load only when it runs.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from typing import Sequence
+
+from icdc_ros.utils import InputError, logger, setup_logging
+
+# verb -> (module, one-line help). Keep in the order of DESIGN §10.
+VERBS: dict[str, tuple[str, str]] = {
+    "synth": ("icdc_ros.data.synth", "generate synthetic multi-place street scenes (4Seasons layout + bags)"),
+    "import-4seasons": ("icdc_ros.data.importer", "import one 4Seasons recording into a rosbag2 MCAP bag"),
+    "play": ("icdc_ros.nodes.bag_player", "replay bags as ROS 2 topics in-process (bag_player node)"),
+    "extract": ("icdc_ros.features.extract", "extract local features into an hloc-layout features.h5"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="icdc", description="iCDC: implicit cross-domain correspondences — one verb per pipeline stage.")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="verb", metavar="VERB")
+    for verb, (module, help_) in VERBS.items():
+        p = sub.add_parser(verb, help=help_, description=help_)
+        p.set_defaults(_module=module)
+        p.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS, help="debug logging")
+        # Arguments are added lazily (below) so that only the chosen verb's module is imported.
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    verb = next((a for a in argv if not a.startswith("-")), None)
+    if verb in VERBS:
+        # Re-parse with the chosen verb's own arguments.
+        sub_action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        module = importlib.import_module(VERBS[verb][0])
+        module.add_arguments(sub_action.choices[verb])
+    args = parser.parse_args(argv)
+    setup_logging(logging.DEBUG if getattr(args, "verbose", False) else logging.INFO)
+    if args.verb is None:
+        parser.print_help()
+        return 2
+    module = importlib.import_module(args._module)
+    try:
+        return int(module.run(args) or 0)
+    except InputError as exc:
+        logger.error("%s", exc)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

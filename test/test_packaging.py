@@ -1,0 +1,104 @@
+"""Packaging: colcon (ament_python) build gives `ros2 run icdc_ros <node>` executables; pip gives the
+same console scripts; package.xml declares every message package the ROS layer imports; one
+parameter YAML per node."""
+from __future__ import annotations
+
+import ast
+import os
+import re
+import subprocess
+import sys
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import pytest
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+VENV_BIN = Path(sys.executable).parent
+
+
+def declared_nodes() -> list[str]:
+    tree = ast.parse((REPO / "setup.py").read_text())
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Assign) and any(getattr(t, "id", None) == "NODES" for t in node.targets):
+            return [ast.literal_eval(e) for e in node.value.elts]
+    raise AssertionError("setup.py has no NODES list")
+
+
+def test_every_node_module_has_main_and_config():
+    nodes = declared_nodes()
+    assert "bag_player" in nodes
+    for node in nodes:
+        src = (REPO / "icdc_ros" / "nodes" / f"{node}.py").read_text()
+        assert re.search(r"^def main\(", src, re.M), f"{node}.py has no main()"
+        cfg = yaml.safe_load((REPO / "config" / f"{node}.yaml").read_text())
+        assert list(cfg) == [node] and "ros__parameters" in cfg[node], f"config/{node}.yaml layout"
+
+
+def test_package_xml_declares_every_ros_dependency():
+    root = ET.parse(REPO / "package.xml").getroot()
+    assert root.attrib["format"] == "3"
+    assert root.find("export/build_type").text == "ament_python"
+    deps = {e.text for e in root.findall("exec_depend")}
+    used = set()
+    for path in list((REPO / "icdc_ros" / "ros").glob("*.py")) + list((REPO / "icdc_ros" / "nodes").glob("*.py")):
+        used |= set(re.findall(r"^\s*(?:from|import) (\w+_msgs|builtin_interfaces|rclpy)\b", path.read_text(), re.M))
+    assert "rclpy" in used
+    missing = used - deps
+    assert not missing, f"package.xml lacks exec_depend for {sorted(missing)}"
+
+
+def test_core_never_imports_rclpy():
+    offenders = []
+    for path in (REPO / "icdc_ros").rglob("*.py"):
+        rel = path.relative_to(REPO / "icdc_ros").parts
+        if rel[0] in ("ros", "nodes"):
+            continue
+        if re.search(r"^\s*(import|from) rclpy", path.read_text(), re.M):
+            offenders.append(str(path))
+    assert not offenders
+
+
+@pytest.mark.timeout(300)
+def test_colcon_build_installs_ros2_run_executables(tmp_path):
+    colcon = VENV_BIN / "colcon"
+    if not colcon.exists():
+        pytest.skip("colcon not installed in this environment")
+    env = dict(os.environ, PATH=f"{VENV_BIN}{os.pathsep}{os.environ['PATH']}")
+    # Build from a copy of the package sources, so the build never touches the checkout.
+    src = tmp_path / "src" / "icdc_ros"
+    src.mkdir(parents=True)
+    for item in ["package.xml", "setup.py", "setup.cfg", "resource", "icdc_ros", "config", "launch_scripts"]:
+        subprocess.run(["cp", "-r", str(REPO / item), str(src / item)], check=True)
+    proc = subprocess.run(
+        [str(colcon), "--log-base", str(tmp_path / "log"), "build", "--base-paths", str(tmp_path / "src"),
+         "--build-base", str(tmp_path / "build"), "--install-base", str(tmp_path / "install")],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=280)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    prefix = tmp_path / "install" / "icdc_ros"
+    assert (prefix / "share" / "ament_index" / "resource_index" / "packages" / "icdc_ros").is_file()
+    assert (prefix / "share" / "icdc_ros" / "package.xml").is_file()
+    for node in declared_nodes():
+        exe = prefix / "lib" / "icdc_ros" / node
+        assert exe.is_file() and os.access(exe, os.X_OK), f"lib/icdc_ros/{node} missing"
+        assert (prefix / "share" / "icdc_ros" / "config" / f"{node}.yaml").is_file()
+    # `ros2 run` resolves lib/<pkg>/<exe> through the ament index: emulate that lookup and run it.
+    site = next((prefix / "lib").glob("python3*/site-packages"))
+    run_env = dict(env, AMENT_PREFIX_PATH=str(prefix), PYTHONPATH=f"{site}{os.pathsep}{env.get('PYTHONPATH', '')}")
+    lookup = subprocess.run([sys.executable, "-c", "from ament_index_python.packages import get_package_prefix;"
+                             "print(get_package_prefix('icdc_ros'))"], env=run_env, capture_output=True, text=True)
+    assert Path(lookup.stdout.strip()) == prefix, lookup.stderr
+    out = subprocess.run([str(prefix / "lib" / "icdc_ros" / "icdc"), "--help"], env=run_env, capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0 and "play" in out.stdout, out.stderr
+
+
+def test_pip_console_scripts_and_module_entry():
+    icdc = VENV_BIN / "icdc"
+    if not icdc.exists():
+        pytest.skip("package not pip-installed into this environment")
+    for exe in ["icdc", *declared_nodes()]:
+        assert (VENV_BIN / exe).exists(), f"{exe} not on PATH after pip install"
+    out = subprocess.run([sys.executable, "-m", "icdc_ros", "--help"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and "import-4seasons" in out.stdout
