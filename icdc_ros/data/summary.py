@@ -12,14 +12,6 @@ from icdc_ros.data import bagio
 from icdc_ros.geometry.poses import camera_center
 
 
-def find_bags(root: Path) -> list[Path]:
-    """rosbag2 directories (with metadata.yaml) under ``root``, sorted; ``root`` itself if it is one."""
-    root = Path(root)
-    if (root / "metadata.yaml").is_file():
-        return [root]
-    return sorted(p.parent for p in root.rglob("metadata.yaml"))
-
-
 @dataclass
 class BagSummary:
     bag: str

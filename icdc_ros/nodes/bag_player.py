@@ -1,0 +1,291 @@
+"""``bag_player`` node and its twin ``icdc play``: replay bags as ROS 2 topics (DESIGN §4).
+
+The node only wires ``icdc_ros.data.player.Player`` (the scheduler) to publishers: the bag's CDR
+bytes are published as they are (no deserialisation), one publisher per topic under the bag's full
+name (optionally prefix-remapped), plus ``/clock`` (rosgraph_msgs/Clock) and ``/diagnostics``.
+
+Pacing runs inside the executor: one timer callback publishes what is due and re-arms itself for
+the next due message, so the node never blocks its executor. It publishes at most one message per
+topic per callback: an rclpy executor takes one message per subscription per turn, so a subscriber
+in the same single-threaded executor never falls behind by more than about two messages — with
+reliable keep-last QoS (depth ``qos_depth``) and ``rate ≤ 0`` ("as fast as subscribers keep up")
+every message arrives. Subscribers in other processes should use a rate factor.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import rclpy
+import rclpy.duration
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.task import Future
+from rosgraph_msgs.msg import Clock
+
+from icdc_ros.data.player import ALIGN_MODES, Pacer, Player, PlayerConfig, PlayItem
+from icdc_ros.ros.convert import stamp_to_ros
+from icdc_ros.ros.node_base import ERROR, OK, WARN, Diagnostics, Param, declare_parameters, load_parameter_file, spin_for, spin_until
+from icdc_ros.ros.qos import PROFILES, qos_for, reliable_qos
+from icdc_ros.ros.types import msg_class
+from icdc_ros.utils import InputError, logger
+
+NODE_NAME = "bag_player"
+PARAMS = {
+    "bags": Param([], "bag directories, their .mcap files, or folders searched recursively for bags; played in order"),
+    "rate": Param(1.0, "replay speed factor (1 = real time); <= 0 = as fast as in-process subscribers keep up"),
+    "loop": Param(False, "repeat the replay from start_offset_s when the bags end"),
+    "start_offset_s": Param(0.0, "skip this many seconds from the start of the timeline (latched topics still play)"),
+    "topics": Param([], "topic filter: full names (/BC1/camera/image_raw) or name suffixes (camera/pose); empty = all"),
+    "poses_file": Param("", "poses.txt (frame_identity tx ty tz qx qy qz qw, T_w_c) published as camera/pose and "
+                            "camera1/pose instead of the bag's; frames missing from it get no pose; empty = bag poses"),
+    "align": Param("sequential", f"how several bags play: {' | '.join(ALIGN_MODES)} (start: first stamps aligned)"),
+    "namespace_remap": Param([], "name prefix remaps OLD=NEW, e.g. /BC1=/query"),
+    "qos_profile": Param("reliable", f"QoS of the replayed topics: {' | '.join(PROFILES)} (latched topics stay latched)"),
+    "qos_depth": Param(10, "keep-last depth of the replayed topics"),
+    "publish_clock": Param(True, "publish /clock (rosgraph_msgs/Clock) from the bag time"),
+    "wait_for_subscribers": Param(0, "before playing, wait until this many subscriptions (summed over the replayed "
+                                     "topics) matched, or, given a list of topic names, until each has one", dynamic=True),
+    "wait_timeout_s": Param(10.0, "give up waiting for subscribers after this long and play anyway (<= 0: wait forever)"),
+    "start_delay_s": Param(0.2, "pause between subscribers matched (or start-up) and the first message, so that "
+                                "discovery settles on the subscribers' side too"),
+    "progress_period_s": Param(5.0, "period of the progress log line and /diagnostics status"),
+}
+MAX_BATCH_S = 0.02  # longest a single timer callback publishes before yielding to the executor
+
+
+def config_from_params(p: dict) -> PlayerConfig:
+    """Scheduler configuration from the node's parameter values (shared by node and twin)."""
+    return PlayerConfig(bags=list(p["bags"]), rate=float(p["rate"]), loop=bool(p["loop"]),
+                        start_offset_s=float(p["start_offset_s"]), topics=list(p["topics"]),
+                        poses_file=p["poses_file"] or None, align=p["align"], namespace_remap=list(p["namespace_remap"]))
+
+
+class BagPlayerNode(Node):
+    """Replays bags; ``done`` (a Future) completes when the bags ended (never with ``loop``)."""
+
+    def __init__(self, node_name: str = NODE_NAME, **kwargs):
+        super().__init__(node_name, **kwargs)
+        self.p = declare_parameters(self, PARAMS)
+        self.done = Future()
+        self.sent = 0
+        self.errors: list[str] = []
+        self.diagnostics = Diagnostics(self)
+        self._pubs: dict[str, object] = {}
+        self._next: PlayItem | None = None
+        self._iter = iter(())
+        self._started = False
+        self._ready_at: float | None = None
+        self._t0 = time.monotonic()
+        self.pacer = Pacer(float(self.p["rate"]))
+        try:
+            self.player = Player(config_from_params(self.p))
+            topics = self.player.topics
+            for t, (msgtype, latched) in topics.items():
+                self._pubs[t] = self.create_publisher(msg_class(msgtype), t, qos_for(
+                    self.p["qos_profile"], latched, int(self.p["qos_depth"])))
+        except InputError as exc:  # bad configuration: log it, publish an error status, play nothing
+            self.player = None
+            self.errors.append(str(exc))
+            self.get_logger().error(str(exc))
+        if self.player is not None:
+            self.errors += self.player.errors
+            for e in self.player.errors:
+                self.get_logger().error(e)
+            self._iter = iter(self.player)
+            self.get_logger().info(
+                f"{len(self.player.bags)} bag(s), {len(self._pubs)} topics, ~{self.player.messages_per_pass} "
+                f"messages per pass, {self.player.duration_ns / 1e9:.2f} s, rate {self.p['rate']}, align {self.p['align']}")
+        self._clock_pub = self.create_publisher(Clock, "/clock", reliable_qos(10)) if self.p["publish_clock"] else None
+        self._timer = self.create_timer(0.0, self._tick)
+        self._report_timer = self.create_timer(max(float(self.p["progress_period_s"]), 0.1), self._report)
+
+    # --- publishing loop -------------------------------------------------------------------------
+
+    def _subscribers_ready(self) -> bool:
+        want = self.p["wait_for_subscribers"]
+        if isinstance(want, (list, tuple)):
+            unknown = [t for t in want if t not in self._pubs]
+            if unknown:
+                self.get_logger().error(f"wait_for_subscribers: {unknown} are not replayed topics; not waiting for them")
+                self.p["wait_for_subscribers"] = want = [t for t in want if t in self._pubs]
+            return all(self._pubs[t].get_subscription_count() > 0 for t in want)
+        return sum(p.get_subscription_count() for p in self._pubs.values()) >= int(want or 0)
+
+    def _tick(self) -> None:
+        if self.player is None or not self._pubs:  # nothing to play (errors were logged)
+            return self._finish()
+        if not self._started:
+            timeout = float(self.p["wait_timeout_s"])
+            if self._ready_at is None:
+                if not self._subscribers_ready():
+                    if timeout <= 0 or time.monotonic() - self._t0 < timeout:
+                        return self._arm(20_000_000)
+                    self.get_logger().warning(f"wait_for_subscribers not satisfied after {timeout} s; playing anyway")
+                self._ready_at = time.monotonic()
+            delay = self._ready_at + float(self.p["start_delay_s"]) - time.monotonic()
+            if delay > 0:
+                return self._arm(int(delay * 1e9))
+            self._peek()  # open the first bag before the clock starts (opening takes tens of ms)
+            self._started = True
+            self.pacer.start()
+        published: set[str] = set()
+        clock_ns = None
+        deadline = time.perf_counter() + MAX_BATCH_S
+        while time.perf_counter() < deadline:
+            item = self._peek()
+            if item is None:
+                break
+            if item.topic in published:  # one message per topic per executor turn (see module doc)
+                break
+            wait = self.pacer.wait_ns(item.play_ns)
+            if wait > 0:
+                self._publish_clock(clock_ns)
+                return self._arm(wait)
+            self._pubs[item.topic].publish(item.data)
+            self._next = None
+            published.add(item.topic)
+            clock_ns = item.clock_ns
+            self.sent += 1
+        self._publish_clock(clock_ns)
+        if self._peek() is None:
+            self._finish()
+        else:
+            self._arm(0)
+
+    def _peek(self) -> PlayItem | None:
+        if self._next is None:
+            self._next = next(self._iter, None)
+        return self._next
+
+    def _arm(self, wait_ns: int) -> None:
+        """Next timer callback in ``wait_ns`` (at most 50 ms, so progress and shutdown stay responsive)."""
+        period = int(min(max(wait_ns, 0), 50_000_000))
+        if period != self._timer.timer_period_ns:
+            self._timer.handle.change_timer_period(period)
+            self._timer.timer_period_ns = period
+        self._timer.reset()
+
+    def _publish_clock(self, clock_ns: int | None) -> None:
+        if self._clock_pub is not None and clock_ns is not None:
+            self._clock_pub.publish(Clock(clock=stamp_to_ros(clock_ns)))
+
+    def _finish(self) -> None:
+        self._timer.cancel()
+        if self.player is not None:
+            self.errors = list(dict.fromkeys(self.errors + self.player.errors))
+        self._report()
+        if not self.done.done():
+            self.done.set_result(self.sent)
+
+    def _report(self) -> None:
+        elapsed = max(time.monotonic() - self._t0, 1e-9)
+        total = self.player.messages_per_pass if self.player else 0
+        pct = 100.0 * self.sent / total if total and not self.p["loop"] else float("nan")
+        values = {"messages_sent": self.sent, "messages_per_pass": total, "percent_done": f"{pct:.1f}",
+                  "rate_msgs_per_s": f"{self.sent / elapsed:.1f}", "errors": len(self.errors),
+                  "poses_missing": self.player.poses_missing if self.player else 0,
+                  "finished": self.done.done() or self._timer.is_canceled()}
+        level = ERROR if self.player is None or (self.errors and not self.sent) else WARN if self.errors else OK
+        message = "; ".join(self.errors[-3:]) if self.errors else ("finished" if values["finished"] else "playing")
+        self.diagnostics.publish(level, message, values)
+        self.get_logger().info(f"sent {self.sent}/{total} ({pct:.1f} %), {values['rate_msgs_per_s']} msg/s"
+                               + (f", {len(self.errors)} error(s)" if self.errors else ""))
+
+    def wait_for_acks(self, timeout_s: float = 2.0) -> None:
+        """Block until reliable subscribers acknowledged everything (before shutting down)."""
+        for pub in self._pubs.values():
+            pub.wait_for_all_acked(rclpy.duration.Duration(seconds=timeout_s))
+
+
+def play(executor, node: BagPlayerNode, drain_s: float = 0.5) -> int:
+    """Spin ``executor`` until ``node`` finished, then ``drain_s`` longer so that subscribers in the
+    executor take the last messages; returns the number of messages sent."""
+    spin_until(executor, node.done.done, timeout_s=float("inf"))
+    node.wait_for_acks()
+    spin_for(executor, drain_s)
+    return node.sent
+
+
+def main(args=None) -> None:
+    """``ros2 run icdc_ros bag_player --ros-args --params-file config/bag_player.yaml``."""
+    rclpy.init(args=args)
+    node = BagPlayerNode()
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    try:
+        play(executor, node)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+
+
+# --- the CLI twin: icdc play -------------------------------------------------------------------
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    # Options default to None = "not given": then --params-file, then the node's default applies.
+    parser.add_argument("bags", nargs="+", metavar="BAG", help="bag directories, .mcap files or folders of bags")
+    parser.add_argument("--rate", type=float, help="speed factor (default 1); <= 0 = as fast as possible")
+    parser.add_argument("--loop", action="store_true", default=None, help="repeat until interrupted")
+    parser.add_argument("--start", type=float, metavar="S", help="start offset in seconds")
+    parser.add_argument("--topics", nargs="+", metavar="T", help="full names or name suffixes")
+    parser.add_argument("--poses-file", metavar="F", help="refined poses.txt published as camera/pose")
+    parser.add_argument("--align", choices=ALIGN_MODES, help="sequential (default) or start")
+    parser.add_argument("--remap", nargs="+", metavar="OLD=NEW", help="name prefix remaps, e.g. /BC1=/query")
+    parser.add_argument("--qos", choices=PROFILES, help="QoS profile of the replayed topics (default reliable)")
+    parser.add_argument("--no-clock", dest="clock", action="store_false", default=None, help="do not publish /clock")
+    parser.add_argument("--wait-for-subscribers", type=int, metavar="N",
+                        help="wait for N matched subscriptions before playing")
+    parser.add_argument("--params-file", metavar="YAML",
+                        help="ROS parameter file (bag_player: ros__parameters:); command-line options override it")
+    parser.add_argument("--dry-run", action="store_true",
+                        help="print what would be published (play_ns topic msgtype stamp_ns bytes); no ROS graph")
+
+
+def parameters_from_args(args: argparse.Namespace) -> dict:
+    """The node's parameter values for these CLI arguments: defaults < --params-file < options."""
+    values = {k: p.default for k, p in PARAMS.items()}
+    if args.params_file:
+        values.update({p.name: p.value for p in load_parameter_file(args.params_file, NODE_NAME)})
+    given = {"bags": [str(b) for b in args.bags], "rate": args.rate, "loop": args.loop, "start_offset_s": args.start,
+             "topics": args.topics, "poses_file": args.poses_file, "align": args.align, "namespace_remap": args.remap,
+             "qos_profile": args.qos, "publish_clock": args.clock, "wait_for_subscribers": args.wait_for_subscribers}
+    values.update({k: v for k, v in given.items() if v is not None})
+    return values
+
+
+def run(args: argparse.Namespace) -> int:
+    values = parameters_from_args(args)
+    if args.dry_run:
+        player = Player(config_from_params(values))
+        for it in player:
+            print(f"{it.play_ns} {it.topic} {it.msgtype} {it.stamp_ns} {len(it.data)}", flush=True)
+        return 1 if player.errors else 0
+    from rclpy.parameter import Parameter
+
+    rclpy.init()
+    try:
+        node = BagPlayerNode(parameter_overrides=[Parameter(k, value=v) for k, v in values.items()
+                                                  if not (isinstance(v, list) and not v)])
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        try:
+            play(executor, node)
+        except KeyboardInterrupt:
+            logger.info("interrupted after %d messages", node.sent)
+        executor.shutdown()
+        node.destroy_node()
+    finally:
+        if rclpy.ok():
+            rclpy.shutdown()
+    if node.player is None:
+        raise InputError(node.errors[0] if node.errors else "bag_player: nothing to play")
+    return 1 if node.errors else 0
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,43 @@
+"""QoS per topic kind (DESIGN §4).
+
+- replay / pipeline topics: reliable, keep-last with a bounded depth, volatile — the player paces
+  itself so that a subscriber can count every message;
+- latched topics (``domain``, ``/extractor/checkpoint``): reliable, transient-local, depth 1, so a
+  late subscriber still gets the last value;
+- ``sensor_data``: best-effort keep-last (live-like replay; may drop under load).
+"""
+from __future__ import annotations
+
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from icdc_ros.utils import InputError
+
+DEFAULT_DEPTH = 10
+PROFILES = ("reliable", "sensor_data")
+
+
+def reliable_qos(depth: int = DEFAULT_DEPTH) -> QoSProfile:
+    """Replay and pipeline topics: reliable, keep-last ``depth``, volatile."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(depth),
+                      reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+
+
+def latched_qos() -> QoSProfile:
+    """Latched topics: reliable, transient-local, keep-last 1."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                      reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def sensor_data_qos(depth: int = 5) -> QoSProfile:
+    """Live-like: best-effort, keep-last ``depth``, volatile (as rclpy's qos_profile_sensor_data)."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(depth),
+                      reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
+
+
+def qos_for(profile: str = "reliable", latched: bool = False, depth: int = DEFAULT_DEPTH) -> QoSProfile:
+    """QoS of a topic: latched topics stay latched under either profile."""
+    if profile not in PROFILES:
+        raise InputError(f"qos_profile must be one of {PROFILES}, got {profile!r}")
+    if latched:
+        return latched_qos()
+    return reliable_qos(depth) if profile == "reliable" else sensor_data_qos(depth)
