@@ -17,3 +17,4 @@ bag_player:
     wait_timeout_s: 10.0
     start_delay_s: 0.2
     progress_period_s: 5.0
+    executor: "events"          # events (rclpy.experimental.EventsExecutor, faster) | single (SingleThreadedExecutor)

@@ -1,9 +1,10 @@
 #!/usr/bin/env python3
 """Play the sample bags in bags/ (every bag below it, sequentially) with a small monitor that
-counts what arrives — both nodes in one process, one SingleThreadedExecutor.
+counts what arrives — both nodes in one process, one executor (the player's ``executor``
+parameter: ``events`` = rclpy.experimental.EventsExecutor by default, or ``single``).
 
     ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST .venv/bin/python launch_scripts/play_sample.py [--bags DIR]
-        [--rate 1.0] [--params-file config/bag_player.yaml]
+        [--rate 1.0] [--params-file config/bag_player.yaml] [--executor events|single]
 """
 from __future__ import annotations
 
@@ -20,13 +21,12 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 import rclpy  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 
 from icdc_ros.data.player import find_bags  # noqa: E402
 from icdc_ros.nodes.bag_player import BagPlayerNode, play  # noqa: E402
-from icdc_ros.ros.node_base import load_parameter_file  # noqa: E402
+from icdc_ros.ros.node_base import EXECUTORS, load_parameter_file, make_executor  # noqa: E402
 from icdc_ros.ros.qos import qos_for  # noqa: E402
 from icdc_ros.ros.types import msg_class  # noqa: E402
 
@@ -60,8 +60,10 @@ class Monitor(Node):
             self._last[topic] = stamp
 
 
-def play_and_monitor(bags: list[Path], rate: float = 0.0, params_file: Path | None = None) -> dict:
-    """Replay ``bags`` with the bag_player node to a Monitor in one SingleThreadedExecutor; returns
+def play_and_monitor(bags: list[Path], rate: float = 0.0, params_file: Path | None = None,
+                     executor: str | None = None) -> dict:
+    """Replay ``bags`` with the bag_player node to a Monitor in one executor (``executor``: events |
+    single; None = the player's ``executor`` parameter, from ``params_file`` or its default); returns
     what arrived (counts, missing, out-of-order, throughput). rclpy is initialised and shut down here."""
     rclpy.init()
     try:
@@ -73,15 +75,15 @@ def play_and_monitor(bags: list[Path], rate: float = 0.0, params_file: Path | No
         expected = player.player.messages_per_pass
         monitor = Monitor(player.player.topics)
         player.p["wait_for_subscribers"] = len(player.player.topics)  # every monitor subscription matched
-        executor = SingleThreadedExecutor()
-        executor.add_node(player)
-        executor.add_node(monitor)
+        ex = make_executor(executor or player.p["executor"])
+        ex.add_node(player)
+        ex.add_node(monitor)
         t0 = time.perf_counter()
-        play(executor, player)
+        play(ex, player)
         wall = time.perf_counter() - t0
         received = sum(monitor.counts.values())
         images = sum(n for t, n in monitor.counts.items() if t.endswith("image_raw"))
-        executor.shutdown()
+        ex.shutdown()
         return {"expected": expected, "sent": player.sent, "received": received,
                 "missing": max(0, expected - received), "out_of_order": monitor.out_of_order,
                 "errors": list(player.errors), "wall_s": wall, "msgs_per_s": received / wall,
@@ -96,12 +98,13 @@ def main() -> int:
     ap.add_argument("--bags", type=Path, default=REPO / "bags")
     ap.add_argument("--rate", type=float, default=1.0, help="speed factor; <= 0 = as fast as possible")
     ap.add_argument("--params-file", type=Path, default=REPO / "config" / "bag_player.yaml")
+    ap.add_argument("--executor", choices=EXECUTORS, help="default: the params file's (events)")
     args = ap.parse_args()
     bags, _ = find_bags([args.bags])
     if not bags:
         print(f"no bags under {args.bags}: generate the sample first (make sample) or pass --bags DIR", file=sys.stderr)
         return 2
-    stats = play_and_monitor(bags, args.rate, args.params_file)
+    stats = play_and_monitor(bags, args.rate, args.params_file, args.executor)
     for t, n in sorted(stats["per_topic"].items()):
         print(f"{n:6d}  {t}")
     print(f"{stats['received']} of {stats['expected']} messages ({stats['megabytes']:.1f} MB) received in "

@@ -1,7 +1,8 @@
 """bag_player node + its twin ``icdc play`` + the replay scheduler, on small bags built here.
 
-The node and a recording subscriber share one SingleThreadedExecutor (in-process): the recorder
-must see every message, with the bag's content and stamps, in order.
+The node and a recording subscriber share one executor (in-process; SingleThreadedExecutor unless a
+test names ``events``, the EventsExecutor): the recorder must see every message, with the bag's
+content and stamps, in order.
 """
 from __future__ import annotations
 
@@ -22,13 +23,12 @@ from icdc_ros.geometry.poses import make_pose, pose_to_tq
 from icdc_ros.utils import InputError
 
 rclpy = pytest.importorskip("rclpy")
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 
 from icdc_ros.nodes.bag_player import BagPlayerNode, play  # noqa: E402
 from icdc_ros.ros import convert  # noqa: E402
-from icdc_ros.ros.node_base import load_parameter_file, spin_until  # noqa: E402
+from icdc_ros.ros.node_base import EXECUTORS, load_parameter_file, make_executor, spin_until  # noqa: E402
 from icdc_ros.ros.qos import latched_qos, reliable_qos  # noqa: E402
 from icdc_ros.ros.types import msg_class  # noqa: E402
 
@@ -118,15 +118,16 @@ def all_topics(prefixes=("/A", "/B"), kinds=KINDS + ("domain", "ground_truth/pos
     return {f"{p}/{k}": types[k] for p in prefixes for k in kinds}
 
 
-def replay(bags_: list, params: dict, topics: dict[str, str] | None = None, until=None, timeout_s: float = 60.0):
-    """Run the player node with ``params`` and a Recorder in one SingleThreadedExecutor."""
+def replay(bags_: list, params: dict, topics: dict[str, str] | None = None, until=None, timeout_s: float = 60.0,
+           executor: str = "single"):
+    """Run the player node with ``params`` and a Recorder in one executor (``single`` | ``events``)."""
     topics = all_topics() if topics is None else topics
     rec = Recorder(topics)
     overrides = [Parameter("bags", value=[str(b) for b in bags_]),
                  Parameter("wait_for_subscribers", value=len(topics))]
     overrides += [Parameter(k, value=v) for k, v in params.items()]
     node = BagPlayerNode(parameter_overrides=overrides)
-    ex = SingleThreadedExecutor()
+    ex = make_executor(executor)
     ex.add_node(rec)
     ex.add_node(node)
     t0 = time.monotonic()
@@ -154,8 +155,9 @@ def check_frame(topic_msg, traj: str, i: int, kind: str, prefix: str | None = No
 
 # --- the node --------------------------------------------------------------------------------------
 
-def test_every_message_in_order_sequential(ros, bags):
-    rec, node, _ = replay([bags["A"], bags["B"]], {"rate": 0.0})
+@pytest.mark.parametrize("executor", EXECUTORS)
+def test_every_message_in_order_sequential(ros, bags, executor):
+    rec, node, _ = replay([bags["A"], bags["B"]], {"rate": 0.0}, executor=executor)
     assert node.sent == 2 * (1 + 4 * N) and not node.errors
     for kind in KINDS:
         got = rec.of(kind)
@@ -237,14 +239,39 @@ def test_loop_repeats_until_stopped(ros, bags):
     assert stamps[2 * N:2 * N + 3] == [stamp("A", i) for i in range(3)]
 
 
-@pytest.mark.parametrize("rate", [1.0, 2.0])
-def test_rate_paces_real_time(ros, bags, rate):
-    rec, node, _ = replay([bags["A"]], {"rate": rate}, all_topics(("/A",), KINDS[:1]))
+@pytest.mark.parametrize("rate,executor", [(1.0, "single"), (2.0, "single"), (2.0, "events")])
+def test_rate_paces_real_time(ros, bags, rate, executor):
+    rec, node, _ = replay([bags["A"]], {"rate": rate}, all_topics(("/A",), KINDS[:1]), executor=executor)
     assert len(rec.got) == N
     span = rec.arrival[-1] - node.pacer.start_ns / 1e9  # from the start of the replay; the bag spans 1.0 s
     assert 1.0 / rate - 0.02 < span < 1.0 / rate + 0.2, span
     gaps = np.diff(rec.arrival)
     assert abs(np.median(gaps) - 0.1 / rate) < 0.01 and gaps.min() > 0.03 / rate, gaps  # spread, not bunched
+
+
+@pytest.mark.timeout(90, method="thread")
+def test_events_executor_many_runs_lose_nothing(bags):
+    """EventsExecutor at rate 0, 8 fresh graphs in a row: every message each time, no hang, and one
+    timer callback per published turn (a reset of the 0-period timer would double them each turn)."""
+    topics = all_topics()
+    for _ in range(8):
+        rclpy.init()
+        try:
+            rec, node, elapsed = replay([bags["A"], bags["B"]], {"rate": 0.0, "start_delay_s": 0.05}, topics,
+                                        executor="events")
+            assert node.sent == 2 * (1 + 4 * N) and not node.errors
+            assert sorted(len(rec.of(k)) for k in KINDS + ("ground_truth/pose",)) == [2 * N] * 4
+            assert [convert.header_stamp_ns(m.header) for _, m in rec.of("camera/image_raw")] == \
+                [stamp(t, i) for t in TRAJS for i in range(N)]
+            assert node.ticks < 2 * N + 40, node.ticks  # ≈ one turn per frame (4 topics per turn), plus waits
+            assert elapsed < 10
+        finally:
+            rclpy.shutdown()
+
+
+def test_bad_executor_is_refused(ros):
+    with pytest.raises(InputError, match="executor must be one of"):
+        make_executor("multi")
 
 
 def test_truncated_and_missing_bags_are_skipped(ros, bags, tmp_path):

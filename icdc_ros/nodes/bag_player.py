@@ -5,11 +5,21 @@ bytes are published as they are (no deserialisation), one publisher per topic un
 name (optionally prefix-remapped), plus ``/clock`` (rosgraph_msgs/Clock) and ``/diagnostics``.
 
 Pacing runs inside the executor: one timer callback publishes what is due and re-arms itself for
-the next due message, so the node never blocks its executor. It publishes at most one message per
-topic per callback: an rclpy executor takes one message per subscription per turn, so a subscriber
-in the same single-threaded executor never falls behind by more than about two messages — with
-reliable keep-last QoS (depth ``qos_depth``) and ``rate ≤ 0`` ("as fast as subscribers keep up")
-every message arrives. Subscribers in other processes should use a rate factor.
+the next due message, so the node never blocks its executor (and never publishes from another
+thread). It publishes at most one message per topic per callback: the SingleThreadedExecutor takes
+one message per subscription per turn, so a subscriber in the same executor never falls behind by
+more than about two messages — with reliable keep-last QoS (depth ``qos_depth``) and ``rate ≤ 0``
+("as fast as subscribers keep up") every message arrives. Subscribers in other processes should use
+a rate factor.
+
+Executors (``executor`` parameter, ``--executor``; ``icdc_ros.ros.node_base.make_executor``):
+``events`` (default) = ``rclpy.experimental.EventsExecutor``, about 2.5× the frame rate of
+``single`` = SingleThreadedExecutor at ``rate 0`` (bench/RESULTS_player.md): its C++ event queue
+runs the subscriptions' events (each takes every message it announces) between two timer firings,
+with no wait set rebuilt per turn. The 0-period timer is never ``reset()`` from its own callback:
+under the EventsExecutor each reset queues one more firing, which doubled the ticks per turn and
+overflowed the subscribers' queues. More than one message per topic per callback gained nothing
+measurable and loses messages once two ticks run back to back, so it stays at one.
 """
 from __future__ import annotations
 
@@ -18,14 +28,14 @@ import time
 
 import rclpy
 import rclpy.duration
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.task import Future
 from rosgraph_msgs.msg import Clock
 
 from icdc_ros.data.player import ALIGN_MODES, Pacer, Player, PlayerConfig, PlayItem
 from icdc_ros.ros.convert import stamp_to_ros
-from icdc_ros.ros.node_base import ERROR, OK, WARN, Diagnostics, Param, declare_parameters, load_parameter_file, spin_for, spin_until
+from icdc_ros.ros.node_base import (ERROR, EXECUTORS, OK, WARN, Diagnostics, Param, declare_parameters,
+                                    load_parameter_file, make_executor, spin_for, spin_until)
 from icdc_ros.ros.qos import PROFILES, qos_for, reliable_qos
 from icdc_ros.ros.types import msg_class
 from icdc_ros.utils import InputError, logger
@@ -50,6 +60,8 @@ PARAMS = {
     "start_delay_s": Param(0.2, "pause between subscribers matched (or start-up) and the first message, so that "
                                 "discovery settles on the subscribers' side too"),
     "progress_period_s": Param(5.0, "period of the progress log line and /diagnostics status"),
+    "executor": Param("events", f"executor that main() and icdc play spin the node in: {' | '.join(EXECUTORS)} "
+                                "(events = rclpy.experimental.EventsExecutor, faster; single = SingleThreadedExecutor)"),
 }
 MAX_BATCH_S = 0.02  # longest a single timer callback publishes before yielding to the executor
 
@@ -69,6 +81,8 @@ class BagPlayerNode(Node):
         self.p = declare_parameters(self, PARAMS)
         self.done = Future()
         self.sent = 0
+        self.ticks = 0  # timer callbacks run
+        self.started_ns: int | None = None  # time.monotonic_ns() when playing began (before opening the first bag)
         self.errors: list[str] = []
         self.diagnostics = Diagnostics(self)
         self._pubs: dict[str, object] = {}
@@ -113,6 +127,7 @@ class BagPlayerNode(Node):
         return sum(p.get_subscription_count() for p in self._pubs.values()) >= int(want or 0)
 
     def _tick(self) -> None:
+        self.ticks += 1
         if self.player is None or not self._pubs:  # nothing to play (errors were logged)
             return self._finish()
         if not self._started:
@@ -126,6 +141,7 @@ class BagPlayerNode(Node):
             delay = self._ready_at + float(self.p["start_delay_s"]) - time.monotonic()
             if delay > 0:
                 return self._arm(int(delay * 1e9))
+            self.started_ns = time.monotonic_ns()
             self._peek()  # open the first bag before the clock starts (opening takes tens of ms)
             self._started = True
             self.pacer.start()
@@ -161,6 +177,9 @@ class BagPlayerNode(Node):
     def _arm(self, wait_ns: int) -> None:
         """Next timer callback in ``wait_ns`` (at most 50 ms, so progress and shutdown stay responsive)."""
         period = int(min(max(wait_ns, 0), 50_000_000))
+        if period == self._timer.timer_period_ns == 0:
+            return  # a 0-period timer fires again by itself; a reset here would make the EventsExecutor
+            # queue a second firing on top of the regular one, doubling the ticks every turn
         if period != self._timer.timer_period_ns:
             self._timer.handle.change_timer_period(period)
             self._timer.timer_period_ns = period
@@ -211,7 +230,11 @@ def main(args=None) -> None:
     """``ros2 run icdc_ros bag_player --ros-args --params-file config/bag_player.yaml``."""
     rclpy.init(args=args)
     node = BagPlayerNode()
-    executor = SingleThreadedExecutor()
+    try:
+        executor = make_executor(node.p["executor"])
+    except InputError as exc:
+        node.get_logger().error(f"{exc}; using 'single'")
+        executor = make_executor("single")
     executor.add_node(node)
     try:
         play(executor, node)
@@ -240,6 +263,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-clock", dest="clock", action="store_false", default=None, help="do not publish /clock")
     parser.add_argument("--wait-for-subscribers", type=int, metavar="N",
                         help="wait for N matched subscriptions before playing")
+    parser.add_argument("--executor", choices=EXECUTORS,
+                        help="events (rclpy.experimental.EventsExecutor, default, faster) or single (SingleThreadedExecutor)")
     parser.add_argument("--params-file", metavar="YAML",
                         help="ROS parameter file (bag_player: ros__parameters:); command-line options override it")
     parser.add_argument("--dry-run", action="store_true",
@@ -253,13 +278,16 @@ def parameters_from_args(args: argparse.Namespace) -> dict:
         values.update({p.name: p.value for p in load_parameter_file(args.params_file, NODE_NAME)})
     given = {"bags": [str(b) for b in args.bags], "rate": args.rate, "loop": args.loop, "start_offset_s": args.start,
              "topics": args.topics, "poses_file": args.poses_file, "align": args.align, "namespace_remap": args.remap,
-             "qos_profile": args.qos, "publish_clock": args.clock, "wait_for_subscribers": args.wait_for_subscribers}
+             "qos_profile": args.qos, "publish_clock": args.clock, "wait_for_subscribers": args.wait_for_subscribers,
+             "executor": args.executor}
     values.update({k: v for k, v in given.items() if v is not None})
     return values
 
 
 def run(args: argparse.Namespace) -> int:
     values = parameters_from_args(args)
+    if values["executor"] not in EXECUTORS:
+        raise InputError(f"bag_player executor must be one of {EXECUTORS}, got {values['executor']!r}")
     if args.dry_run:
         player = Player(config_from_params(values))
         for it in player:
@@ -271,7 +299,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         node = BagPlayerNode(parameter_overrides=[Parameter(k, value=v) for k, v in values.items()
                                                   if not (isinstance(v, list) and not v)])
-        executor = SingleThreadedExecutor()
+        executor = make_executor(values["executor"])
         executor.add_node(node)
         try:
             play(executor, node)

@@ -1,6 +1,7 @@
 """Helpers every icdc node uses: parameters declared once from a table of defaults with
-descriptions, parameter YAML files (``node_name: ros__parameters:``), /diagnostics, and spinning an
-in-process executor until a condition holds (tests, launch scripts, CLI twins)."""
+descriptions, parameter YAML files (``node_name: ros__parameters:``), /diagnostics, the executor to spin
+in (``make_executor``: ``events`` | ``single``), and spinning an in-process executor until a
+condition holds (tests, launch scripts, CLI twins)."""
 from __future__ import annotations
 
 import time
@@ -11,7 +12,7 @@ from typing import Any, Callable, Mapping
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import Executor
+from rclpy.executors import Executor, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter, parameter_dict_from_yaml_file
 
@@ -72,6 +73,24 @@ class Diagnostics:
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = self.node.get_clock().now().to_msg()
         self.pub.publish(msg)
+
+
+EXECUTORS = ("events", "single")
+
+
+def make_executor(kind: str = "events") -> Executor:
+    """A new executor: ``events`` = ``rclpy.experimental.EventsExecutor`` (C++ event queue: each
+    subscription event takes every message it announces; no wait set rebuilt per turn), ``single`` =
+    ``SingleThreadedExecutor``. With ``events``, publish only from callbacks that it runs (timers,
+    subscriptions), never from another thread while it spins (that can deadlock), and do not
+    ``reset()`` a 0-period timer from its own callback (each reset queues an extra firing)."""
+    if kind == "events":
+        from rclpy.experimental import EventsExecutor
+
+        return EventsExecutor()
+    if kind == "single":
+        return SingleThreadedExecutor()
+    raise InputError(f"executor must be one of {EXECUTORS}, got {kind!r}")
 
 
 def spin_until(executor: Executor, condition: Callable[[], bool], timeout_s: float, step_s: float = 0.01) -> bool:
