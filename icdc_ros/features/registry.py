@@ -1,0 +1,70 @@
+"""Extractor registry: a name -> a factory building an ``Extractor`` (R2D2 now; SIFT etc. plug in here).
+
+    extractor = build_extractor("r2d2", weights=None, max_keypoints=5000, device=None)
+    feats = extractor.extract(image)            # keypoints N×2, descriptors D×N, scores N (+ extras)
+    desc = extractor.describe(image, keypoints)  # D×N at given keypoints, no detection
+
+A new extractor registers with ``@register("name", needs_weights=...)`` on a factory taking
+``(weights, max_keypoints, device, **options)``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Protocol, runtime_checkable
+
+import numpy as np
+
+from icdc_ros.utils import InputError
+
+SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+R2D2_DEFAULT_WEIGHTS = SHARED_DATA / "r2d2" / "r2d2_WASF_N16.pt"
+
+
+@runtime_checkable
+class Extractor(Protocol):
+    name: str
+    descriptor_dim: int
+
+    def extract(self, image: np.ndarray) -> dict[str, np.ndarray]:
+        """uint8 HxW or HxWx3 (RGB) -> dict(keypoints N×2 float32 [ours, DESIGN §3], descriptors D×N, scores N, ...)."""
+
+    def describe(self, image: np.ndarray, keypoints: np.ndarray, scales: np.ndarray | None = None) -> np.ndarray:
+        """Descriptors D×N at the given keypoints (N×2), without detecting."""
+
+
+@dataclass(frozen=True)
+class Entry:
+    factory: Callable[..., Extractor]
+    default_weights: Path | None
+    help: str
+
+
+REGISTRY: dict[str, Entry] = {}
+
+
+def register(name: str, default_weights: Path | None = None, help: str = "") -> Callable:
+    def deco(factory):
+        REGISTRY[name] = Entry(factory, default_weights, help)
+        return factory
+    return deco
+
+
+def build_extractor(name: str, weights: str | Path | None = None, max_keypoints: int = 5000,
+                    device: str | None = None, **options) -> Extractor:
+    if name not in REGISTRY:
+        raise InputError(f"unknown extractor {name!r}; known: {', '.join(sorted(REGISTRY))}")
+    entry = REGISTRY[name]
+    weights = Path(weights) if weights else entry.default_weights
+    return entry.factory(weights=weights, max_keypoints=max_keypoints, device=device, **options)
+
+
+def _r2d2(weights, max_keypoints, device, **options):
+    from icdc_ros.features.r2d2 import R2D2Extractor
+    if weights is None:
+        raise InputError("extractor r2d2 needs --weights (or use r2d2_default for the official weights)")
+    return R2D2Extractor(weights, max_keypoints=max_keypoints, device=device, **options)
+
+
+register("r2d2", R2D2_DEFAULT_WEIGHTS, "R2D2 multiscale; --weights CKPT (official weights by default)")(_r2d2)
+register("r2d2_default", R2D2_DEFAULT_WEIGHTS, "R2D2 with the official r2d2_WASF_N16 weights")(_r2d2)
