@@ -19,15 +19,38 @@ VERBS: dict[str, tuple[str, str]] = {
     "synth": ("icdc_ros.data.synth", "generate synthetic multi-place street scenes (4Seasons layout + bags)"),
     "import-4seasons": ("icdc_ros.data.importer", "import one 4Seasons recording into a rosbag2 MCAP bag"),
     "play": ("icdc_ros.nodes.bag_player", "replay bags as ROS 2 topics in-process (bag_player node)"),
+    "refine-map": ("icdc_ros.sfm.refine", "refine the joint map of a place (and per-pair maps) from bags"),
+    "train-nerf": ("icdc_ros.nerf.train", "train per-domain block NeRFs with sparse depth supervision"),
+    "render-depth": ("icdc_ros.nerf.render", "render z-depth from block NeRFs into DESIGN §5 depth files"),
+    "eval-depth": ("icdc_ros.nerf.evaluate", "depth-quality report of block NeRFs on held-out frames"),
+    "correspondences": ("icdc_ros.correspondence.generate", "build a correspondence dataset from a depth source"),
     "extract": ("icdc_ros.features.extract", "extract local features into an hloc-layout features.h5"),
+    "train-extractor": ("icdc_ros.features.train", "train an extractor (R2D2, SiLK) on correspondence datasets"),
+    "localize": ("icdc_ros.localization.localize", "localize a query bag against a prior map"),
+    "benchmark": ("icdc_ros.benchmark.cli", "relative-pose, absolute-pose and pairs-file benchmarks"),
+    "experiment": ("icdc_ros.experiment", "the paper's experiment: every method, train on two places, test on the third"),
 }
+
+
+def available_verbs() -> dict[str, tuple[str, str]]:
+    """The verbs whose module is part of this installation (checked without importing it)."""
+    import importlib.util
+
+    out = {}
+    for verb, (module, help_) in VERBS.items():
+        try:
+            if importlib.util.find_spec(module) is not None:
+                out[verb] = (module, help_)
+        except ModuleNotFoundError:
+            pass
+    return out
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="icdc", description="iCDC: implicit cross-domain correspondences — one verb per pipeline stage.")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="verb", metavar="VERB")
-    for verb, (module, help_) in VERBS.items():
+    for verb, (module, help_) in available_verbs().items():
         p = sub.add_parser(verb, help=help_, description=help_)
         p.set_defaults(_module=module)
         p.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS, help="debug logging")
@@ -39,7 +62,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     verb = next((a for a in argv if not a.startswith("-")), None)
-    if verb in VERBS:
+    if verb in available_verbs():
         # Re-parse with the chosen verb's own arguments.
         sub_action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
         module = importlib.import_module(VERBS[verb][0])
