@@ -6,7 +6,7 @@ What runs today (it grows with the pipeline issues):
 1. every bag under ``--bags`` is summarised offline (frames, distance, GNSS-anchor share, domain
    labels, error of ``camera/pose`` against the truth for synthetic bags);
 2. the ``bag_player`` node replays all bags as fast as its subscribers keep up, in one
-   SingleThreadedExecutor with a monitor node that subscribes to every image, camera_info and pose
+   executor with a monitor node that subscribes to every image, camera_info and pose
    topic and checks that each message arrives, in stamp order;
 3. ``report.md``, ``report.json`` and ``overview.png`` (trajectories per place, a frame per domain).
 """
@@ -56,7 +56,8 @@ def write_report(run_dir: Path, report: dict) -> None:
         f"{report['elapsed_s']:.1f} s end to end.", "",
         "## What ran", "",
         "Offline summary of every bag, then the `bag_player` node replaying all bags (as fast as the "
-        "subscriber keeps up) to an in-process monitor node in one SingleThreadedExecutor. The later stages "
+        "subscriber keeps up) to an in-process monitor node in one executor (the player's `executor` "
+        "parameter, `config/bag_player.yaml`). The later stages "
         "of the paper's pipeline (map refinement, NeRF depth, correspondences, training, benchmarks) are "
         "not built yet; this report grows with them.", "",
         "## Trajectories", "",
@@ -64,7 +65,10 @@ def write_report(run_dir: Path, report: dict) -> None:
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for b in s:
-        dom = ", ".join(f"{k}={v}" for k, v in b["domain"].items() if k != "place") or "—"
+        d = b["domain"]
+        dom = " / ".join(str(d[k]) for k in ("domain", "season", "daytime", "weather") if k in d) or "—"
+        if d.get("extra_objects"):
+            dom += " (+" + ", ".join(d["extra_objects"]) + ")"
         anchors = f"{100 * b['anchor_fraction']:.0f} %" if b["anchor_fraction"] is not None else "—"
         err = (f"{b['pose_error_median_m']:.2f} / {b['pose_error_max_m']:.2f}"
                if b["pose_error_median_m"] is not None else "—")
@@ -113,7 +117,10 @@ def main(argv: list[str] | None = None) -> int:
         logger.error("no bags under %s (regenerate the sample with `make sample`)", args.bags)
         return 2
     run_dir = args.runs / name
-    run_dir.mkdir(parents=True, exist_ok=False)
+    if run_dir.exists():
+        logger.error("run directory %s exists: choose another --name (reports are never overwritten)", run_dir)
+        return 2
+    run_dir.mkdir(parents=True)
     logger.info("main job %s: %d bags under %s", name, len(bags), args.bags)
     summaries, arrays = zip(*(summarize_bag(b) for b in bags))
     plot_overview(list(summaries), list(arrays), run_dir / "overview.png")

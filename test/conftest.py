@@ -25,3 +25,13 @@ def shared_data() -> Path:
 @pytest.fixture(scope="session")
 def repo_root() -> Path:
     return REPO
+
+
+@pytest.fixture(scope="session")
+def synth_test_dir(tmp_path_factory) -> Path:
+    """`icdc synth --preset test --seed 0` made once per test session (recordings + bags)."""
+    from icdc_ros.cli import main
+
+    out = tmp_path_factory.mktemp("synth") / "test_preset"
+    assert main(["synth", "--preset", "test", "--seed", "0", "--out", str(out)]) == 0
+    return out
