@@ -31,8 +31,12 @@ sample: $(STAMP)
 	rm -rf .cache/sample && $(VENV)/bin/icdc synth --preset sample --seed 0 --out .cache/sample
 	rm -rf bags && mkdir -p bags && cp -r .cache/sample/bags/* bags/
 
+# Benchmarks (figures in the README). The R2D2 one compares against a checkout of naver/r2d2
+# outside this tree: make bench R2D2_OFFICIAL=/tmp/r2d2_official
 bench: $(STAMP)
-	for b in bench/bench_*.py; do $(PY) $$b || exit 1; done
+	for b in bench/bench_*.py; do \
+	  case $$b in *bench_r2d2.py) [ -n "$(R2D2_OFFICIAL)" ] && $(PY) $$b --official $(R2D2_OFFICIAL) || true;; \
+	  *) $(PY) $$b || exit 1;; esac; done
 
 clean:
 	rm -rf runs build install log .pytest_cache

@@ -102,3 +102,15 @@ def test_pip_console_scripts_and_module_entry():
         assert (VENV_BIN / exe).exists(), f"{exe} not on PATH after pip install"
     out = subprocess.run([sys.executable, "-m", "icdc_ros", "--help"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and "import-4seasons" in out.stdout
+
+
+def test_every_registered_verb_has_help():
+    """DESIGN §10: each available verb documents its arguments with --help."""
+    from icdc_ros.cli import available_verbs
+
+    verbs = available_verbs()
+    assert {"synth", "import-4seasons", "play", "extract"} <= set(verbs)
+    for verb in verbs:
+        out = subprocess.run([sys.executable, "-m", "icdc_ros", verb, "--help"], capture_output=True, text=True,
+                             timeout=120)
+        assert out.returncode == 0 and "usage: icdc" in out.stdout, (verb, out.stderr)
