@@ -34,38 +34,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
 
-import numpy as np
-
 from icdc_ros.data import bagio
-from icdc_ros.geometry.poses import pose_from_tq
+from icdc_ros.data.poses_io import read_poses_txt  # noqa: F401  (the one poses.txt reader, re-exported)
 from icdc_ros.utils import InputError, logger
 
 ALIGN_MODES = ("sequential", "start")
 POSE_TOPICS = {"camera/pose": "cam0", "camera1/pose": "cam1"}
-
-
-# --- poses.txt (DESIGN §5) ---------------------------------------------------------------------
-
-def read_poses_txt(path: Path) -> dict[str, np.ndarray]:
-    """``frame_identity tx ty tz qx qy qz qw`` per line (T_w_c; '#' comments) → {identity: 4×4}."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"poses file {path} does not exist")
-    poses: dict[str, np.ndarray] = {}
-    for n, line in enumerate(path.read_text().splitlines(), 1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        parts = line.split()
-        try:
-            bagio.parse_frame_identity(parts[0])
-            vals = [float(v) for v in parts[1:]]
-            if len(vals) != 7 or not np.all(np.isfinite(vals)):
-                raise ValueError("expected 7 finite numbers tx ty tz qx qy qz qw")
-            poses[parts[0]] = pose_from_tq(vals[:3], vals[3:])
-        except (ValueError, InputError) as exc:
-            raise InputError(f"{path}:{n}: bad pose line {line!r}: {exc}") from exc
-    return poses
 
 
 # --- bag discovery, topic filter and remap -----------------------------------------------------

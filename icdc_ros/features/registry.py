@@ -68,3 +68,20 @@ def _r2d2(weights, max_keypoints, device, **options):
 
 register("r2d2", R2D2_DEFAULT_WEIGHTS, "R2D2 multiscale; --weights CKPT (official weights by default)")(_r2d2)
 register("r2d2_default", R2D2_DEFAULT_WEIGHTS, "R2D2 with the official r2d2_WASF_N16 weights")(_r2d2)
+
+
+def _sift(weights, max_keypoints, device, **options):
+    from icdc_ros.features.sift import SiftExtractor
+    return SiftExtractor(max_keypoints=max_keypoints, **options)
+
+
+register("sift", None, "OpenCV SIFT with RootSIFT descriptors (no weights; the embedded default)")(_sift)
+DEFAULT_EXTRACTOR = "sift"
+
+
+def _silk(weights, max_keypoints, device, **options):
+    from icdc_ros.features.silk import build_silk
+    return build_silk(weights, max_keypoints, device, **options)
+
+
+register("silk", None, "SiLK-style, trained from scratch (icdc train-extractor --extractor silk); --weights CKPT")(_silk)

@@ -1,0 +1,239 @@
+"""``icdc refine-map``: joint map of a place from its trajectory bags (paper §III, DESIGN §5).
+
+    icdc refine-map --bags B1 B2 ... --out MAP_DIR [--pairs-too] [--gnss-only]
+
+Pipeline (hloc's shape, our parts): poses from the importer (GNSS anchors + VIO placement) →
+features (``--extractor``, SIFT by default; R2D2 by name) → covisible pairs from the poses
+(``geometry.pairs.nearest_pairs``: n nearest intra and inter, distance and viewing-angle limits) →
+mutual-NN matching (``features.matching``) + a robust essential-matrix check → tracks →
+triangulation with the poses fixed → bundle adjustment (reprojection error, Cauchy loss).
+
+GNSS anchoring (``--anchors``): ``fixed`` (default) holds the GNSS anchor frames constant: (1) BA with
+the anchor frames held fixed refines the VIO-placed frames in the GNSS world frame and cleans the
+tracks, (2) BA with every pose free (gauge held) gives the visually consistent shape, (3) one
+similarity transform fitted to all anchor positions puts it back into the world frame, so the
+anchors' independent GNSS noise could average out — that is ``aligned`` (priors through one global
+similarity); on our small synthetic places its visual shape was not rigid enough (1.7 % scale,
+10 cm anchor residuals), so ``fixed`` (stop after (1)) is the default. pycolmap's own pose-prior BA is position-only and its Sim3 pre-alignment fails on a
+straight drive (collinear anchors), hence this scheme. The paper matched with SuperPoint +
+SuperGlue and refined featuremetrically (PixSfM); neither is available offline, so this is SIFT (or
+R2D2) + reprojection-error BA.
+
+Writes ``MAP_DIR/joint/`` and, with ``--pairs-too``, ``MAP_DIR/pairs/<A>__<B>/`` (each: ``model/``
+COLMAP binary model, ``poses.txt`` T_w_c, ``features.h5``, ``matches.h5`` (verified matches),
+``pairs.txt`` (hloc), ``report.json`` + ``report.md``). ``--gnss-only`` builds the maps of the GNSS
+frames only (the paper's benchmark maps).
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pycolmap
+from tqdm import tqdm
+
+from icdc_ros.data.poses_io import write_poses_txt
+from icdc_ros.features.h5io import write_features, write_matches
+from icdc_ros.features.matching import match_numpy
+from icdc_ros.features.registry import DEFAULT_EXTRACTOR, REGISTRY, build_extractor
+from icdc_ros.geometry.pairs import nearest_pairs, write_pairs_txt
+from icdc_ros.geometry.poses import umeyama_alignment
+from icdc_ros.sfm import triangulate as tri
+from icdc_ros.sfm.frames import Trajectory, load_trajectory
+from icdc_ros.sfm.report import map_report, report_markdown
+from icdc_ros.sfm.two_view import estimate_relative_pose
+from icdc_ros.utils import InputError, atomic_path, atomic_write_text, check_output_path, logger
+
+
+@dataclass
+class MapConfig:
+    extractor: str = DEFAULT_EXTRACTOR
+    weights: str | None = None
+    max_keypoints: int = 4096
+    ratio: float | None = 0.9
+    k_intra: int = 5
+    k_inter: int = 5
+    max_distance_m: float = 15.0
+    max_angle_deg: float = 45.0
+    min_inliers: int = 15
+    threshold_px: float = 1.5
+    anchors: str = "fixed"  # 'fixed' | 'aligned' (see the module docstring)
+    seed: int = 0
+
+
+@dataclass
+class Frames:
+    """All frames of a map, flattened in trajectory then stamp order."""
+    names: list[str]
+    traj: list[str]
+    cameras: list
+    camera_ids: list[int]
+    T_init: np.ndarray
+    is_anchor: np.ndarray
+    T_gt: np.ndarray | None
+
+    @classmethod
+    def of(cls, trajs: list[Trajectory]) -> "Frames":
+        gt = None if any(t.T_gt is None for t in trajs) else np.concatenate([t.T_gt for t in trajs])
+        return cls([n for t in trajs for n in t.names], [t.traj for t in trajs for _ in t.names],
+                   [t.camera for t in trajs for _ in t.names], [k + 1 for k, t in enumerate(trajs) for _ in t.names],
+                   np.concatenate([t.T_w_c for t in trajs]), np.concatenate([t.is_anchor for t in trajs]), gt)
+
+
+def extract_all(trajs: list[Trajectory], cfg: MapConfig) -> dict[str, dict[str, np.ndarray]]:
+    ex = build_extractor(cfg.extractor, cfg.weights, max_keypoints=cfg.max_keypoints)
+    feats = {}
+    for t in trajs:
+        for name, img in tqdm(list(zip(t.names, t.images)), desc=f"extract {t.traj}", unit="img", leave=False):
+            f = ex.extract(img)
+            f["image_size"] = np.array([img.shape[1], img.shape[0]], np.int32)
+            feats[name] = f
+    return feats
+
+
+def match_and_verify(pairs: list[tuple[str, str]], feats: dict, K: dict[str, np.ndarray], cfg: MapConfig
+                     ) -> tuple[dict[tuple[str, str], np.ndarray], dict[str, int]]:
+    """Mutual-NN matches of each pair kept only when a robust essential matrix has ≥ ``min_inliers``
+    inliers; returns ({pair: M×2 inlier matches}, counts of rejected pairs by reason)."""
+    out, rejected = {}, {"no_features": 0, "few_matches": 0, "geometry": 0}
+    for a, b in tqdm(pairs, desc="match", unit="pair", leave=False):
+        fa, fb = feats[a], feats[b]
+        if fa["keypoints"].shape[0] < 8 or fb["keypoints"].shape[0] < 8:
+            rejected["no_features"] += 1
+            continue
+        m0, _ = match_numpy(fa["descriptors"], fb["descriptors"], ratio=cfg.ratio)
+        idx = np.flatnonzero(m0 >= 0)
+        if len(idx) < cfg.min_inliers:
+            rejected["few_matches"] += 1
+            continue
+        m = np.stack([idx, m0[idx]], -1)
+        res = estimate_relative_pose(fa["keypoints"][m[:, 0]], fb["keypoints"][m[:, 1]], K[a], K[b], "opencv",
+                                     cfg.threshold_px, cfg.seed)
+        if not res.ok or res.num_inliers < cfg.min_inliers:
+            rejected["geometry"] += 1
+            continue
+        out[(a, b)] = m[res.inliers]
+    return out, rejected
+
+
+def build_map(fr: Frames, feats: dict, verified: dict, cfg: MapConfig) -> tuple[pycolmap.Reconstruction, np.ndarray, dict]:
+    """Triangulate with the initial poses, then BA as ``cfg.anchors`` says. Returns (model, T_w_c, log)."""
+    index = {n: i for i, n in enumerate(fr.names)}
+    kps = [feats[n]["keypoints"].astype(np.float64) for n in fr.names]
+    m_idx = {(index[a], index[b]): m for (a, b), m in verified.items() if a in index and b in index}
+    tracks = tri.build_tracks([len(k) for k in kps], m_idx)
+    anchors = np.flatnonzero(fr.is_anchor)
+    if len(anchors) == 0:
+        raise InputError("no GNSS anchor frame among the map's frames: nothing fixes the world frame")
+    log: dict = {"tracks": len(tracks), "stages": []}
+    T = fr.T_init.copy()
+    rec = None
+    for thr in (4.0, 2.0):  # triangulate, BA with anchors fixed; again with the refined poses
+        X, kept = tri.triangulate_tracks(tracks, kps, fr.cameras, T, max_reproj_px=thr)
+        rec = tri.build_reconstruction(fr.names, fr.cameras, fr.camera_ids, T, kps, X, kept)
+        st = tri.bundle_adjust(rec, anchors)
+        removed = tri.filter_observations(rec, thr)
+        T = tri.poses_of(rec, len(fr.names))
+        log["stages"].append({"stage": f"anchors_fixed_{thr:g}px", "points": rec.num_points3D(),
+                              "removed_obs": removed, **asdict(st)})
+    if cfg.anchors == "aligned" and len(anchors) >= 3:
+        fixed = pycolmap.Reconstruction(rec)
+        st = tri.bundle_adjust(rec, fix_gauge=True)
+        removed = tri.filter_observations(rec, 2.0)
+        T_vis = tri.poses_of(rec, len(fr.names))
+        s, R, t = umeyama_alignment(T_vis[anchors, :3, 3], fr.T_init[anchors, :3, 3])
+        rec.transform(pycolmap.Sim3d(s, pycolmap.Rotation3d(R), t))
+        T_al = tri.poses_of(rec, len(fr.names))
+        resid = np.linalg.norm(T_al[anchors, :3, 3] - fr.T_init[anchors, :3, 3], axis=1)
+        log["stages"].append({"stage": "free_aligned", "points": rec.num_points3D(), "removed_obs": removed,
+                              "sim3_scale": s, "anchor_residual_rms_m": float(np.sqrt(np.mean(resid ** 2))), **asdict(st)})
+        if not st.converged and st.final_cost > st.initial_cost or np.sqrt(np.mean(resid ** 2)) > 1.0:
+            logger.warning("free BA + alignment disagrees with GNSS (rms %.2f m): keeping anchors fixed", np.sqrt(np.mean(resid ** 2)))
+            rec, log["fallback"] = fixed, "anchors_fixed"
+        else:
+            T = T_al
+    return rec, tri.poses_of(rec, len(fr.names)), log
+
+
+def write_map(out: Path, fr: Frames, feats: dict, verified: dict, pairs: list, rec, T: np.ndarray, report: dict) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "model").mkdir()
+    rec.write(str(out / "model"))
+    write_poses_txt(out / "poses.txt", dict(zip(fr.names, T)))
+    write_pairs_txt(out / "pairs.txt", pairs)
+    with h5py.File(out / "features.h5", "w") as f:
+        for n in fr.names:
+            write_features(f, n, feats[n])
+    with h5py.File(out / "matches.h5", "w") as f:
+        for (a, b), m in verified.items():
+            m0 = np.full(len(feats[a]["keypoints"]), -1, np.int32)
+            m0[m[:, 0]] = m[:, 1]
+            write_matches(f, a, b, m0, (m0 >= 0).astype(np.float32))
+    atomic_write_text(out / "report.json", json.dumps(report, indent=1) + "\n")
+    atomic_write_text(out / "report.md", report_markdown(report))
+
+
+def main(bags: list[Path], out: Path, pairs_too: bool = False, gnss_only: bool = False, cfg: MapConfig | None = None,
+         overwrite: bool = False) -> Path:
+    cfg = cfg or MapConfig()
+    out = Path(out)
+    check_output_path(out, overwrite)
+    if cfg.anchors not in ("aligned", "fixed"):
+        raise InputError(f"--anchors must be aligned or fixed, not {cfg.anchors!r}")
+    t0 = time.perf_counter()
+    trajs = [load_trajectory(b, anchors_only=gnss_only) for b in tqdm(bags, desc="read bags", unit="bag", leave=False)]
+    if len({t.traj for t in trajs}) != len(trajs):
+        raise InputError("two bags hold the same trajectory: " + ", ".join(t.traj for t in trajs))
+    feats = extract_all(trajs, cfg)
+    K = {n: t.camera.K for t in trajs for n in t.names}
+    pairs = nearest_pairs([t.frameset() for t in trajs], cfg.k_intra, cfg.k_inter, cfg.max_distance_m, cfg.max_angle_deg)
+    verified, rejected = match_and_verify(pairs, feats, K, cfg)
+    logger.info("%d pairs, %d verified (rejected: %s)", len(pairs), len(verified), rejected)
+    groups = [("joint", trajs)] + ([(f"pairs/{a.traj}__{b.traj}", [a, b]) for a, b in itertools.combinations(trajs, 2)]
+                                   if pairs_too else [])
+    with atomic_path(out) as tmp:
+        for sub, group in groups:
+            fr = Frames.of(group)
+            names = set(fr.names)
+            sub_pairs = [p for p in pairs if p[0] in names and p[1] in names]
+            sub_ver = {p: m for p, m in verified.items() if p[0] in names and p[1] in names}
+            rec, T, log = build_map(fr, feats, sub_ver, cfg)
+            report = map_report(fr, rec, T, log, {"pairs": len(sub_pairs), "verified": len(sub_ver),
+                                                  "rejected": rejected if sub == "joint" else None},
+                                {**asdict(cfg), "bags": [str(b) for b in bags], "gnss_only": gnss_only})
+            write_map(tmp / sub, fr, feats, sub_ver, sub_pairs, rec, T, report)
+            logger.info("%s: %s", sub, report.get("summary"))
+    logger.info("wrote %s in %.1f s", out, time.perf_counter() - t0)
+    return out
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--bags", nargs="+", type=Path, required=True, help="trajectory bags of one place")
+    parser.add_argument("--out", type=Path, required=True, help="map directory (joint/, pairs/)")
+    parser.add_argument("--pairs-too", action="store_true", help="also the per-trajectory-pair maps pairs/<A>__<B>/")
+    parser.add_argument("--gnss-only", action="store_true", help="use the GNSS anchor frames only (benchmark maps)")
+    parser.add_argument("--extractor", default=DEFAULT_EXTRACTOR, choices=sorted(REGISTRY), help="local features")
+    parser.add_argument("--weights", default=None, help="extractor weights (learned extractors)")
+    parser.add_argument("--max-keypoints", type=int, default=4096)
+    parser.add_argument("--k-intra", type=int, default=5, help="nearest frames of the same trajectory per frame")
+    parser.add_argument("--k-inter", type=int, default=5, help="nearest frames of each other trajectory per frame")
+    parser.add_argument("--max-distance-m", type=float, default=15.0, help="pair distance limit (camera centres)")
+    parser.add_argument("--max-angle-deg", type=float, default=45.0, help="pair viewing-direction limit")
+    parser.add_argument("--anchors", default="fixed", choices=("aligned", "fixed"),
+                        help="GNSS anchors as priors (similarity-aligned free BA) or held fixed")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the robust estimators")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing MAP_DIR")
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = MapConfig(extractor=args.extractor, weights=args.weights, max_keypoints=args.max_keypoints,
+                    k_intra=args.k_intra, k_inter=args.k_inter, max_distance_m=args.max_distance_m,
+                    max_angle_deg=args.max_angle_deg, anchors=args.anchors, seed=args.seed)
+    main(args.bags, args.out, args.pairs_too, args.gnss_only, cfg, args.overwrite)
+    return 0

@@ -1,0 +1,54 @@
+"""icdc benchmark relative on a tiny synthetic place: tables, CDF, results, bad input."""
+import json
+
+import numpy as np
+import pytest
+
+from icdc_ros.cli import main as cli
+
+
+@pytest.fixture(scope="module")
+def place(tmp_path_factory):
+    from icdc_ros.data.synth import generate
+    from icdc_ros.data.synth.domains import PlaceSpec, Preset, TrajectorySpec
+    p = Preset("tiny", 192, 96, 12, 24.0, rate_hz=5.0, stereo=False,
+               places=(PlaceSpec("P1", "straight", (TrajectorySpec("sunny"), TrajectorySpec("overcast"))),))
+    out = generate(tmp_path_factory.mktemp("synth") / "tiny", p, seed=0, supersample=1)
+    return sorted((out / "bags" / "P1").iterdir())
+
+
+def test_relative_benchmark_truth_poses(place, tmp_path):
+    out = tmp_path / "run"
+    assert cli(["benchmark", "relative", "--bags", *map(str, place), "--poses", "truth", "--ratio", "0.9",
+                "--out", str(out)]) == 0
+    res = json.loads((out / "results.json").read_text())
+    kinds = {(r["reference"], r["query"]): r for r in res["trajectory_pairs"]}
+    assert len(kinds) == 4 and sum(r["intra"] for r in kinds.values()) == 2
+    assert res["table2"]["intra"]["median_deg"] < 10  # same domain: easy
+    assert 0 <= res["table2"]["cross"]["auc"]["20"] <= 1
+    for p in res["pairs"]:
+        assert 0 <= p["error_deg"] <= 180
+        assert p["error_deg"] == pytest.approx(max(p["rotation_error_deg"], p["translation_error_deg"]))
+        if p["ok"]:
+            assert np.allclose(np.asarray(p["R"]) @ np.asarray(p["R"]).T, np.eye(3), atol=1e-6)
+    # Table III cells are means over query trajectories of the per-pair medians
+    for ref, cell in res["table3"]["cells"].items():
+        cross = [r["median_deg"] for r in res["trajectory_pairs"] if r["reference"] == ref and not r["intra"]]
+        assert cell["cross"] == pytest.approx(np.mean(cross))
+    md = (out / "tables.md").read_text()
+    assert "Table II" in md and "Table III" in md and "ALL" in md
+    assert (out / "cdf.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # refused without --overwrite, output untouched
+    assert cli(["benchmark", "relative", "--bags", *map(str, place), "--poses", "truth", "--out", str(out)]) == 2
+
+
+def test_relative_benchmark_bad_inputs(place, tmp_path):
+    (tmp_path / "emptymap").mkdir()
+    assert cli(["benchmark", "relative", "--bags", str(place[0]), "--poses", str(tmp_path / "emptymap"),
+                "--out", str(tmp_path / "r1")]) == 2
+    assert not (tmp_path / "r1").exists()
+    # trajectory pairs with no keyframes in range are reported, not a crash
+    from icdc_ros.benchmark.relative import main
+    res = main([place[0]], "truth", tmp_path / "r2", max_distance_m=0.01, max_angle_deg=0.01)
+    assert res["empty_trajectory_pairs"][0]["reason"] == "no keyframes in range"
+    assert res["trajectory_pairs"] == []
