@@ -66,7 +66,7 @@ def test_refine_map_layout_and_quality(map_dir, place):
 
 
 @pytest.mark.xfail(reason="issue 3 gap: GNSS noise (3 cm/axis) dominates the initial error on this data; "
-                          "fixed anchors cannot halve it (see bench/NOTES_maps.md)", strict=False)
+                          "fixed anchors cannot halve it (see bench/NOTES_maps.md)", strict=True)
 def test_refinement_halves_median_position_error(map_dir):
     t = json.loads((map_dir / "joint" / "report.json").read_text())["truth"]
     assert t["median_position_ratio"] <= 0.5

@@ -13,16 +13,25 @@ occluded points whose depth happens to reproject nearby; the metric test rejects
 Conventions (DESIGN §3): pixels (x = column, y = row) with centres at integer coordinates; depth is
 z-depth in metres, NaN invalid; poses T_w_c camera-to-world. Works on numpy arrays or torch tensors
 (CPU or CUDA); everything is vectorised over pixels.
+
+What makes it fast (bench/RESULTS_correspondences.md): the relative pose and the matrices
+``A = K_j R_ji K_i⁻¹``, ``b = K_j t_ji`` are composed once in float64 (so large world coordinates lose
+nothing), then each pixel costs ``p′ ~ d · A[x y 1]ᵀ + b`` on H×W planes in float32, where
+``A[x y 1]ᵀ`` is an outer sum of a row and a column (no N×3 point arrays, no matrix products per
+pixel); J's depth and its validity mask are sampled in one ``grid_sample`` call (validity < 1 ⇒ a
+contributing neighbour is NaN); matches are gathered once from the final mask.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 ALPHA_PX = 2.0
 BETA_M = 0.15
+_FLOAT_DTYPES = (np.float16, np.float32, np.float64)
 
 
 @dataclass
@@ -33,6 +42,7 @@ class DenseCorrespondences:
     ``matches``: N×4 float32 ``x_i y_i x_j y_j`` of the kept pixels (row-major order of I).
     ``loop_err_px`` / ``depth_err_m``: N errors of the kept matches.
     ``stats``: counts of valid source pixels and of each rejection reason.
+    ``reason``: empty when matches were kept, else why none were (e.g. the frames do not overlap).
     """
 
     aflow: np.ndarray
@@ -40,95 +50,142 @@ class DenseCorrespondences:
     loop_err_px: np.ndarray
     depth_err_m: np.ndarray
     stats: dict
+    reason: str = field(default="")
 
 
-def _t(x, device, dtype=torch.float64) -> torch.Tensor:
-    return torch.as_tensor(np.asarray(x) if not torch.is_tensor(x) else x, device=device).to(dtype)
+# --- input checks (ValueError naming the argument) ---------------------------------------------
 
+def _depth(x, name: str, device, dtype) -> torch.Tensor:
+    dt = x.dtype if torch.is_tensor(x) else np.asarray(x).dtype
+    ok = dt.is_floating_point if torch.is_tensor(x) else any(dt == d for d in _FLOAT_DTYPES)
+    if not ok:
+        hint = " (integer depth such as uint16 millimetres: convert to float metres, NaN for invalid)" \
+            if not (torch.is_tensor(x) and dt == torch.bool) else ""
+        raise ValueError(f"{name}: depth must be float z-depth in metres, got dtype {dt}{hint}")
+    t = torch.as_tensor(x if torch.is_tensor(x) else np.require(x, requirements="W"), device=device)
+    if t.ndim != 2 or min(t.shape) < 2:
+        raise ValueError(f"{name}: depth must be an H×W map (H, W ≥ 2), got shape {tuple(t.shape)}")
+    return t.to(dtype)
+
+
+def _matrix(x, name: str, shape: tuple[int, int]) -> np.ndarray:
+    a = (x.detach().cpu().numpy() if torch.is_tensor(x) else np.asarray(x))
+    if a.shape != shape or not np.issubdtype(a.dtype, np.number):
+        raise ValueError(f"{name}: expected a numeric {shape[0]}×{shape[1]} matrix, got shape {a.shape} dtype {a.dtype}")
+    a = a.astype(np.float64)
+    if not np.isfinite(a).all():
+        raise ValueError(f"{name}: contains NaN or inf")
+    if shape == (3, 3) and not (a[0, 0] > 0 and a[1, 1] > 0 and np.allclose(a[2], [0, 0, 1])):
+        raise ValueError(f"{name}: not a pinhole intrinsics matrix (fx, fy > 0, last row 0 0 1): {a.tolist()}")
+    if shape == (4, 4):
+        R = a[:3, :3]
+        if not np.allclose(a[3], [0, 0, 0, 1]) or not np.allclose(R @ R.T, np.eye(3), atol=1e-4) \
+                or np.linalg.det(R) < 0:
+            raise ValueError(f"{name}: not a rigid camera-to-world transform (rotation + translation, last row 0 0 0 1)")
+    return a
+
+
+def _threshold(x: float, name: str) -> float:
+    x = float(x)
+    if not x > 0:  # also rejects NaN
+        raise ValueError(f"{name}: must be > 0 (or inf to switch the test off), got {x}")
+    return x
+
+
+# --- sampling ------------------------------------------------------------------------------------
 
 def sample_bilinear_nan(img: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """Bilinear sample of H×W ``img`` at float pixel coords (centres at integers). NaN outside
-    [0, W−1]×[0, H−1] and wherever a neighbour with non-zero weight is NaN (no blending across holes)."""
+    """Bilinear sample of H×W ``img`` at float pixel coords (centres at integers), any shape of x/y.
+    NaN outside [0, W−1]×[0, H−1] and wherever a neighbour with non-zero weight is NaN or inf
+    (no blending across holes). One ``grid_sample`` of (image with holes zeroed, validity)."""
     H, W = img.shape
+    valid = torch.isfinite(img)
+    src = torch.stack([torch.where(valid, img, torch.zeros_like(img)), valid.to(img.dtype)])[None]
     inside = (x >= 0) & (x <= W - 1) & (y >= 0) & (y <= H - 1)
-    x, y = torch.nan_to_num(x, nan=0.0).clamp(0, W - 1), torch.nan_to_num(y, nan=0.0).clamp(0, H - 1)
-    x0, y0 = x.floor().long().clamp(max=W - 2 if W > 1 else 0), y.floor().long().clamp(max=H - 2 if H > 1 else 0)
-    fx, fy = x - x0, y - y0
-    x1, y1 = (x0 + 1).clamp(max=W - 1), (y0 + 1).clamp(max=H - 1)
-    out = torch.zeros_like(x)
-    bad = ~inside
-    for v, w in ((img[y0, x0], (1 - fx) * (1 - fy)), (img[y0, x1], fx * (1 - fy)),
-                 (img[y1, x0], (1 - fx) * fy), (img[y1, x1], fx * fy)):
-        used = w > 0
-        bad |= used & torch.isnan(v)
-        out = out + torch.where(used, v, torch.zeros_like(v)) * w
-    return torch.where(bad, torch.full_like(out, float("nan")), out)
+    gx = torch.nan_to_num(x, nan=0.0).clamp(0, W - 1) * (2.0 / max(W - 1, 1)) - 1.0
+    gy = torch.nan_to_num(y, nan=0.0).clamp(0, H - 1) * (2.0 / max(H - 1, 1)) - 1.0
+    grid = torch.stack([gx, gy], -1).reshape(1, 1, -1, 2).to(img.dtype)
+    s = F.grid_sample(src, grid, mode="bilinear", padding_mode="border", align_corners=True)[0, :, 0]
+    ok = inside.reshape(-1) & (s[1] >= 1.0 - 1e-4)
+    return torch.where(ok, s[0], torch.full_like(s[0], float("nan"))).reshape(x.shape)
+
+
+# --- the core --------------------------------------------------------------------------------------
+
+def _ray_planes(A: torch.Tensor, H: int, W: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The three H×W planes of A·[x y 1]ᵀ over the pixel grid, as outer sums of a row and a column."""
+    x = torch.arange(W, device=A.device, dtype=A.dtype)[None, :]
+    y = torch.arange(H, device=A.device, dtype=A.dtype)[:, None]
+    return tuple(A[k, 0] * x + (A[k, 1] * y + A[k, 2]) for k in range(3))
 
 
 def dense_correspondences(depth_i, depth_j, K_i, K_j, T_w_i, T_w_j, alpha_px: float = ALPHA_PX,
-                          beta_m: float = BETA_M, device: str | torch.device | None = None) -> DenseCorrespondences:
+                          beta_m: float = BETA_M, device: str | torch.device | None = None,
+                          dtype: torch.dtype = torch.float32) -> DenseCorrespondences:
     """Dense, filtered correspondences from frame I to frame J (see module docstring).
 
-    ``depth_i`` (H×W) and ``depth_j`` (H′×W′): z-depth in metres, NaN invalid (numpy or torch).
+    ``depth_i`` (H×W) and ``depth_j`` (H′×W′): float z-depth in metres, NaN invalid (numpy or torch).
     ``K_i``, ``K_j``: 3×3 intrinsics at the depth maps' resolution. ``T_w_i``, ``T_w_j``: 4×4 T_w_c.
     ``alpha_px``: loop-consistency threshold; ``beta_m``: depth-consistency threshold (metres); pass
-    ``float('inf')`` to switch a test off. Computed in float64 on ``device`` (default: the depth's device).
+    ``float('inf')`` to switch a test off. Per-pixel maths in ``dtype`` (float32 by default: the pose
+    composition is float64, so coordinates stay within ~1e-4 px of float64) on ``device`` (default:
+    the depth's device). Bad input raises ``ValueError`` naming the argument; frames that share no
+    pixel give an empty result whose ``reason`` says why.
     """
     if device is None:
         device = depth_i.device if torch.is_tensor(depth_i) else "cpu"
-    Di, Dj = _t(depth_i, device), _t(depth_j, device)
-    if Di.ndim != 2 or Dj.ndim != 2:
-        raise ValueError(f"depth maps must be H×W, got {tuple(Di.shape)} and {tuple(Dj.shape)}")
-    Ki, Kj, Twi, Twj = (_t(a, device) for a in (K_i, K_j, T_w_i, T_w_j))
-    T_j_i = torch.linalg.inv(Twj) @ Twi
-    T_i_j = torch.linalg.inv(T_j_i)
+    Di, Dj = _depth(depth_i, "depth_i", device, dtype), _depth(depth_j, "depth_j", device, dtype)
+    Ki, Kj = _matrix(K_i, "K_i", (3, 3)), _matrix(K_j, "K_j", (3, 3))
+    Twi, Twj = _matrix(T_w_i, "T_w_i", (4, 4)), _matrix(T_w_j, "T_w_j", (4, 4))
+    alpha_px, beta_m = _threshold(alpha_px, "alpha_px"), _threshold(beta_m, "beta_m")
+    T_j_i = np.linalg.solve(Twj, Twi)  # float64 composition
+    T_i_j = np.linalg.inv(T_j_i)
+    A_ji = Kj @ T_j_i[:3, :3] @ np.linalg.inv(Ki)
+    A_ij = Ki @ T_i_j[:3, :3] @ np.linalg.inv(Kj)
+    b_ji, b_ij = Kj @ T_j_i[:3, 3], Ki @ T_i_j[:3, 3]
+    A, B = (torch.as_tensor(np.concatenate([M, v[:, None]], 1), device=device, dtype=dtype)
+            for M, v in ((A_ji, b_ji), (A_ij, b_ij)))
     H, W = Di.shape
-    ys, xs = torch.meshgrid(torch.arange(H, device=device, dtype=torch.float64),
-                            torch.arange(W, device=device, dtype=torch.float64), indexing="ij")
-    d = Di.reshape(-1)
-    x, y = xs.reshape(-1), ys.reshape(-1)
-    valid_src = torch.isfinite(d) & (d > 0)
-
-    def lift(u, v, z, K):
-        return torch.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)
-
-    def move(T, X):
-        return X @ T[:3, :3].T + T[:3, 3]
-
-    def proj(X, K):
-        z = X[:, 2]
-        return K[0, 0] * X[:, 0] / z + K[0, 2], K[1, 1] * X[:, 1] / z + K[1, 2], z
-
-    X_j = move(T_j_i, lift(x, y, d, Ki))
-    xj, yj, zj = proj(X_j, Kj)
-    in_front = zj > 0
     Hj, Wj = Dj.shape
-    in_bounds = in_front & (xj >= -0.5) & (xj <= Wj - 0.5) & (yj >= -0.5) & (yj <= Hj - 0.5)
-    # Sample J's depth at p′ (coordinates in [-0.5, 0) or (W−1, W−0.5] clamp to the border pixel).
-    dj = sample_bilinear_nan(Dj, xj.clamp(0, Wj - 1), yj.clamp(0, Hj - 1))
-    has_depth_j = in_bounds & torch.isfinite(dj) & (dj > 0)
-    # Loop: lift p′ with J's depth, back into I, project to p″.
-    X_back = move(T_i_j, lift(xj, yj, dj, Kj))
-    xb, yb, _ = proj(X_back, Ki)
-    loop_err = torch.hypot(xb - x, yb - y)
-    depth_err = (zj - dj).abs()
-    candidate = valid_src & has_depth_j
-    loop_ok = candidate & (loop_err <= alpha_px)
-    depth_ok = candidate & (depth_err <= beta_m)
-    keep = loop_ok & depth_ok
-    aflow = torch.full((H * W, 2), float("nan"), dtype=torch.float64, device=device)
-    aflow[keep] = torch.stack([xj[keep], yj[keep]], -1)
-    matches = torch.stack([x[keep], y[keep], xj[keep], yj[keep]], -1).float()
-    stats = {
-        "pixels": int(H * W),
-        "valid_source": int(valid_src.sum()),
-        "out_of_view": int((valid_src & ~in_bounds).sum()),
-        "no_target_depth": int((valid_src & in_bounds & ~has_depth_j).sum()),
-        "loop_rejected": int((candidate & ~loop_ok).sum()),
-        "depth_rejected": int((candidate & ~depth_ok).sum()),
-        "kept": int(keep.sum()),
-    }
+    with torch.no_grad():
+        r0, r1, r2 = _ray_planes(A[:, :3], H, W)
+        zj = Di * r2 + A[2, 3]               # z of I's point in J
+        xj = (Di * r0 + A[0, 3]) / zj         # p′
+        yj = (Di * r1 + A[1, 3]) / zj
+        valid_src = torch.isfinite(Di) & (Di > 0)
+        in_bounds = valid_src & (zj > 0) & (xj >= -0.5) & (xj <= Wj - 0.5) & (yj >= -0.5) & (yj <= Hj - 0.5)
+        # coordinates in [-0.5, 0) or (W−1, W−0.5] sample the border pixel
+        Dj = torch.where(Dj > 0, Dj, torch.full_like(Dj, float("nan")))  # depth ≤ 0 is invalid too
+        dj = sample_bilinear_nan(Dj, xj.clamp(0, Wj - 1), yj.clamp(0, Hj - 1))
+        candidate = in_bounds & ~torch.isnan(dj)
+        zb = dj * (B[2, 0] * xj + B[2, 1] * yj + B[2, 2]) + B[2, 3]   # lift p′ with D_J, back into I
+        xb = (dj * (B[0, 0] * xj + B[0, 1] * yj + B[0, 2]) + B[0, 3]) / zb
+        yb = (dj * (B[1, 0] * xj + B[1, 1] * yj + B[1, 2]) + B[1, 3]) / zb
+        xs = torch.arange(W, device=device, dtype=dtype)[None, :]
+        ys = torch.arange(H, device=device, dtype=dtype)[:, None]
+        loop_err = torch.hypot(xb - xs, yb - ys)
+        depth_err = (zj - dj).abs()
+        loop_ok = candidate & (loop_err <= alpha_px)
+        depth_ok = candidate & (depth_err <= beta_m)
+        keep = loop_ok & depth_ok
+        nan = torch.full_like(xj, float("nan"))
+        aflow = torch.stack([torch.where(keep, xj, nan), torch.where(keep, yj, nan)], -1)
+        idx = keep.reshape(-1).nonzero().squeeze(1)
+        gather = lambda t: t.reshape(-1)[idx].float()  # noqa: E731
+        matches = torch.stack([(idx % W).float(), (idx // W).float(), gather(xj), gather(yj)], -1)
+        counts = torch.stack([t.sum() for t in (valid_src, in_bounds, candidate, loop_ok, depth_ok)]).tolist()
+    n_valid, n_in, n_cand, n_loop, n_depth = (int(c) for c in counts)
+    stats = {"pixels": H * W, "valid_source": n_valid, "out_of_view": n_valid - n_in,
+             "no_target_depth": n_in - n_cand, "loop_rejected": n_cand - n_loop,
+             "depth_rejected": n_cand - n_depth, "kept": int(len(idx))}
+    reason = ""
+    if not len(idx):
+        reason = ("no valid depth in depth_i" if not n_valid else
+                  "no overlap: no pixel of I projects into J" if not n_in else
+                  "no overlap: J has no depth where I's pixels land" if not n_cand else
+                  "every candidate failed the loop or depth test")
+        stats["reason"] = reason
     return DenseCorrespondences(
-        aflow=aflow.reshape(H, W, 2).float().cpu().numpy(), matches=matches.cpu().numpy(),
-        loop_err_px=loop_err[keep].float().cpu().numpy(), depth_err_m=depth_err[keep].float().cpu().numpy(),
-        stats=stats)
+        aflow=aflow.float().cpu().numpy(), matches=matches.cpu().numpy(),
+        loop_err_px=gather(loop_err).cpu().numpy(), depth_err_m=gather(depth_err).cpu().numpy(),
+        stats=stats, reason=reason)
