@@ -1,0 +1,213 @@
+"""Benchmark of the dense correspondence core (800×400) and of the correspondence pipeline throughput.
+
+Side by side in one run: ``icdc_ros.correspondence.dense_correspondences`` (float32 planes, one
+grid_sample) and a straightforward torch implementation of the same maths (N×3 points: unproject,
+transform, project, grid_sample of J's depth, back-project, both tests), float32 and float64; the
+float64 reference also measures the precision lost by float32. Then the generator's throughput
+(pair selection + correspondences + atomic dataset writes) in pairs/s on a synthetic street at
+200×100 and 400×200.
+
+    .venv/bin/python bench/bench_correspondences.py [--repeat 30] [--out bench/RESULTS_correspondences.md]
+"""
+from __future__ import annotations
+
+import argparse
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from icdc_ros.correspondence import dense_correspondences
+from icdc_ros.correspondence.quality import street_depth, street_poses
+from icdc_ros.geometry import PinholeCamera
+
+
+def reference_dense(depth_i, depth_j, K_i, K_j, T_w_i, T_w_j, alpha_px=2.0, beta_m=0.15, dtype=torch.float32):
+    """The straightforward torch version (what one writes first): N×3 points, matrix products, grid_sample."""
+    t = lambda a: torch.as_tensor(np.asarray(a), dtype=dtype)  # noqa: E731
+    Di, Dj, Ki, Kj, Twi, Twj = map(t, (depth_i, depth_j, K_i, K_j, T_w_i, T_w_j))
+    H, W = Di.shape
+    T_j_i = torch.linalg.inv(Twj) @ Twi
+    T_i_j = torch.linalg.inv(T_j_i)
+    ys, xs = torch.meshgrid(torch.arange(H, dtype=dtype), torch.arange(W, dtype=dtype), indexing="ij")
+    pix = torch.stack([xs.reshape(-1), ys.reshape(-1), torch.ones(H * W, dtype=dtype)], -1)
+    d = Di.reshape(-1)
+    X_i = (pix @ torch.linalg.inv(Ki).T) * d[:, None]
+    X_j = X_i @ T_j_i[:3, :3].T + T_j_i[:3, 3]
+    p_j = X_j @ Kj.T
+    uv = p_j[:, :2] / p_j[:, 2:]
+    valid = torch.isfinite(Dj)
+    src = torch.stack([torch.nan_to_num(Dj, nan=0.0), valid.to(dtype)])[None]
+    grid = torch.stack([uv[:, 0] / (W - 1) * 2 - 1, uv[:, 1] / (H - 1) * 2 - 1], -1).reshape(1, 1, -1, 2)
+    s = F.grid_sample(src, grid, mode="bilinear", align_corners=True)[0, :, 0]
+    dj = torch.where(s[1] > 0.9999, s[0], torch.full_like(s[0], float("nan")))
+    X_jb = (torch.cat([uv, torch.ones_like(dj)[:, None]], -1) @ torch.linalg.inv(Kj).T) * dj[:, None]
+    X_ib = X_jb @ T_i_j[:3, :3].T + T_i_j[:3, 3]
+    p_ib = X_ib @ Ki.T
+    uv_b = p_ib[:, :2] / p_ib[:, 2:]
+    inside = (X_j[:, 2] > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] <= W - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= H - 0.5)
+    loop = torch.linalg.norm(uv_b - pix[:, :2], dim=-1)
+    keep = inside & torch.isfinite(d) & torch.isfinite(dj) & (loop <= alpha_px) & ((X_j[:, 2] - dj).abs() <= beta_m)
+    aflow = torch.where(keep[:, None], uv, torch.full_like(uv, float("nan"))).reshape(H, W, 2)
+    return aflow, keep.reshape(H, W)
+
+
+def timeit(fn, repeat: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(times))
+
+
+def bench_core(repeat: int) -> tuple[list[str], dict]:
+    cam = PinholeCamera(800, 400, 400.0, 400.0, 399.5, 199.5)
+    T_i, T_j = street_poses([0.0, 2.0])
+    Di, Dj = street_depth(cam, T_i).astype(np.float32), street_depth(cam, T_j).astype(np.float32)
+    args = (Di, Dj, cam.K, cam.K, T_i, T_j)
+    ms_fast = timeit(lambda: dense_correspondences(*args), repeat)
+    ms_ref32 = timeit(lambda: reference_dense(*args), repeat)
+    ms_ref64 = timeit(lambda: reference_dense(*args, dtype=torch.float64), repeat)
+    ms_fast64 = timeit(lambda: dense_correspondences(*args, dtype=torch.float64), repeat)
+    r32 = dense_correspondences(*args)
+    r64 = dense_correspondences(*args, dtype=torch.float64)
+    a_ref, keep_ref = reference_dense(*args, dtype=torch.float64)
+    k32, k64 = np.isfinite(r32.aflow[..., 0]), np.isfinite(r64.aflow[..., 0])
+    both = k32 & k64
+    prec = dict(max_px=float(np.abs(r32.aflow[both] - r64.aflow[both]).max()),
+                flips=int((k32 != k64).sum()), kept=int(k64.sum()),
+                ref_agree=int((keep_ref.numpy() == k64).sum()), pixels=k64.size)
+    rows = [
+        "| implementation (800×400, one pair) | ms / pair | × straightforward float32 |",
+        "|---|---:|---:|",
+        f"| `dense_correspondences` float32 (default) | {ms_fast:.1f} | {ms_fast / ms_ref32:.2f} |",
+        f"| `dense_correspondences` float64 | {ms_fast64:.1f} | {ms_fast64 / ms_ref32:.2f} |",
+        f"| straightforward torch float32 (N×3 points, grid_sample) | {ms_ref32:.1f} | 1.00 |",
+        f"| straightforward torch float64 | {ms_ref64:.1f} | {ms_ref64 / ms_ref32:.2f} |",
+        "",
+        f"Precision of float32 vs float64 (same code): max |Δ aflow| = {prec['max_px']:.2e} px over "
+        f"{prec['kept']} kept pixels; {prec['flips']} pixels change their keep decision "
+        f"(threshold ties); float64 core vs float64 straightforward reference: "
+        f"{prec['ref_agree']}/{prec['pixels']} identical keep decisions.",
+    ]
+    return rows, dict(fast_ms=ms_fast, ref32_ms=ms_ref32, ref64_ms=ms_ref64, fast64_ms=ms_fast64, **prec)
+
+
+def bench_throughput(sizes=((200, 100), (400, 200)), frames: int = 40) -> list[str]:
+    from icdc_ros.correspondence.generate import CorrespondenceGenerator, Frame
+    from icdc_ros.correspondence.sources import DenseDepthSource
+
+    rows = ["| frames W×H | frames | pairs | pairs/s (select + correspond + write) |", "|---|---:|---:|---:|"]
+    for W, H in sizes:
+        cam = PinholeCamera(W, H, W / 2, W / 2, (W - 1) / 2, (H - 1) / 2)
+        trajs = {"A": street_poses(np.arange(frames) * 2.5), "B": street_poses(np.arange(frames) * 2.5 + 1.0)}
+        seq = []
+        for traj, poses in trajs.items():
+            for k, T in enumerate(poses):
+                seq.append(Frame(f"{traj}/cam0/{1_000_000_000 * (k + 1)}", T, cam,
+                                 np.zeros((H, W), np.uint8), street_depth(cam, T).astype(np.float32)))
+        with tempfile.TemporaryDirectory() as tmp:
+            gen = CorrespondenceGenerator(Path(tmp), DenseDepthSource("truth"))
+            t0 = time.perf_counter()
+            n = sum(len(gen.add(f)) for f in seq) + len(gen.flush())
+            dt = time.perf_counter() - t0
+        rows.append(f"| {W}×{H} | {len(seq)} | {n} | {n / dt:.1f} |")
+    return rows
+
+
+def quality(png_dir: Path) -> list[str]:
+    """Quality on the synthetic sample (P1, 3 trajectories, the 6 m rule), α/β table, forward motion, pictures."""
+    from icdc_ros.correspondence.generate import bag_frames
+    from icdc_ros.correspondence.plots import plot_pair
+    from icdc_ros.correspondence.quality import quality_table
+    from icdc_ros.correspondence.sources import DenseDepthSource
+    from icdc_ros.geometry.training_stream import StreamFrame, TrainingStream
+
+    bags = sorted(Path("bags/P1").iterdir())
+    frames = [f for b in bags for f in bag_frames(b, "ground_truth/pose", "ground_truth/depth")]
+    ts = TrainingStream()
+    pairs = [(a.payload, b.payload) for f in frames for a, b in ts.add(StreamFrame(f.name, f.traj, f.stamp_ns, f.T_w_c, f))]
+    pairs += [(a.payload, b.payload) for a, b in ts.flush()]
+    rng = np.random.default_rng(0)
+    noisy = {}
+
+    def noisy_depth(f):  # stand-in for NeRF depth: 5 % multiplicative noise + 2 % floaters 3 m in front
+        if f.name not in noisy:
+            d = f.depth * (1 + 0.05 * rng.standard_normal(f.depth.shape)).astype(np.float32)
+            fl = rng.random(f.depth.shape) < 0.02
+            d[fl] = np.maximum(d[fl] - 3.0, 0.5)
+            noisy[f.name] = d
+        return noisy[f.name], f.camera
+
+    srcs = {"true depth": lambda a, b: DenseDepthSource("truth", None, a, b),
+            "noisy depth (simulated, not NeRF)": lambda a, b: DenseDepthSource("noisy", noisy_depth, a, b)}
+    intra = sum(a.traj == b.traj for a, b in pairs)
+    rows = ["Pairs: the streaming 6 m rule on bags/P1 (3 trajectories × 50 frames, 200×100): "
+            f"{len(pairs)} pairs ({intra} intra, {len(pairs) - intra} cross).", "",
+            "| source | α px | β m | within 1 px | within 2 px | density | × oracle density |", "|---|---:|---:|---:|---:|---:|---:|"]
+    ab = [(2.0, 0.15), (1.0, 0.15), (4.0, 0.15), (2.0, 0.05), (2.0, 0.5), (2.0, float("inf")), (float("inf"), 0.15)]
+    for r in quality_table(pairs, srcs, ab):
+        rows.append(f"| {r['source']} | {r['alpha_px']:g} | {r['beta_m']:g} | {100 * r['within_1px']:.1f} % | "
+                    f"{100 * r['within_2px']:.1f} % | {100 * r['density']:.1f} % | {r['rel_density']:.2f} |")
+    rows += ["", "Sparse-map depth: no `MAP_DIR/joint` from `icdc refine-map` on the sample yet (the test builds a "
+             "model from truth: ≥ 85 % within 1 px); NeRF depth: `icdc_ros.nerf.render` not in the tree yet — rerun "
+             "this script once it is, with `icdc render-depth` output as `depth:DIR`.", ""]
+    # forward motion: J 2 m ahead, floaters in J's depth near the image centre
+    cam = PinholeCamera(200, 100, 100.0, 100.0, 99.5, 49.5)
+    Ti, Tj = street_poses([0.0, 2.0])
+    Di, Dj = street_depth(cam, Ti), street_depth(cam, Tj)
+    Dj_bad = Dj.copy()
+    Dj_bad[30:70, 70:130] *= 0.6  # a floater: J's depth 40 % short in the centre
+    from icdc_ros.correspondence.quality import score_matches, true_targets
+
+    gt = true_targets(Di, Dj, cam.K, cam.K, Ti, Tj)
+    rows += ["Forward motion (street, J 2 m ahead of I, J's depth 40 % short in a 60×40 centre window):", "",
+             "| tests | kept | within 2 px | kept in the centre window |", "|---|---:|---:|---:|"]
+    for label, beta in (("loop only (β = ∞)", float("inf")), ("loop + depth (β = 0.15 m)", 0.15)):
+        r = dense_correspondences(Di, Dj_bad, cam.K, cam.K, Ti, Tj, beta_m=beta)
+        s = score_matches(r.matches, gt)
+        m = r.matches
+        centre = int(((m[:, 2] >= 70) & (m[:, 2] < 130) & (m[:, 3] >= 30) & (m[:, 3] < 70)).sum())
+        rows.append(f"| {label} | {len(m)} | {100 * s['within_2px']:.1f} % | {centre} |")
+    # pictures: one cross pair of the sample
+    fi, fj = next((a, b) for a, b in pairs if a.traj != b.traj)
+    r = dense_correspondences(fi.depth, fj.depth, fi.camera.K, fj.camera.K, fi.T_w_c, fj.T_w_c)
+    plot_pair(png_dir / "correspondences_pair.png", fi.image, fj.image, r.matches, r.loop_err_px, r.aflow,
+              f"{fi.name} → {fj.name}")
+    r = dense_correspondences(Di, Dj_bad, cam.K, cam.K, Ti, Tj, beta_m=float("inf"))
+    img = lambda D: (255 * np.clip(np.nan_to_num(D, nan=80) / 40, 0, 1)).astype(np.uint8)  # noqa: E731
+    plot_pair(png_dir / "correspondences_forward_loop_only.png", img(Di), img(Dj_bad), r.matches, r.loop_err_px,
+              r.aflow, "forward motion, loop test only (depth images)")
+    rows += ["", "Pictures: `bench/correspondences_pair.png`, `bench/correspondences_forward_loop_only.png`."]
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=30)
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args()
+    cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")), "?")
+    core_rows, _ = bench_core(args.repeat)
+    thr = bench_throughput()
+    qual = quality(Path(__file__).parent)
+    text = "\n".join([
+        "# Correspondence benchmark", "",
+        f"Machine: {cpu}, {torch.get_num_threads()} torch threads, torch {torch.__version__}, "
+        f"Python {platform.python_version()}.",
+        f"Command: `.venv/bin/python bench/bench_correspondences.py --repeat {args.repeat}` (median of the repeats).", "",
+        *core_rows, "", "Generator throughput (truth depth of a synthetic street, 2 trajectories, 6 m rule):", "",
+        *thr, "", "## Quality (synthetic oracle)", "", *qual, ""])
+    print(text)
+    if args.out:
+        args.out.write_text(text)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,186 @@
+"""The correspondence generator (library object of the ``correspondence_generator`` node) and its
+offline twin ``icdc correspondences``.
+
+    icdc correspondences --bags BAG... --source nerf:DIR|depth:DIR|sparse:MAP_DIR|truth|homography --out DATA_DIR
+
+:class:`CorrespondenceGenerator` takes frames in stamp order (per trajectory), selects training pairs
+with the streaming rule (:mod:`icdc_ros.geometry.training_stream`, one stream per place: trajectories
+of different places live in different world frames), computes each pair's matches with the source
+and writes the pair to the dataset (DESIGN §5: frames once, pair file atomically, manifest line
+last). The homography source pairs each reference keyframe with itself. The twin reads frames from
+bags with the same synchroniser the node uses (exact stamps of image + camera_info + pose [+ depth]),
+feeds them bag after bag, and writes ``DATA_DIR/report.json`` (intra / cross counts, drops by reason).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from icdc_ros.correspondence.dataset import write_frame, write_pair
+from icdc_ros.correspondence.dense import ALPHA_PX, BETA_M
+from icdc_ros.correspondence.sources import SOURCES, Frame, HomographySource, PairResult, PairSource, make_source
+from icdc_ros.data import bagio
+from icdc_ros.geometry.training_stream import StreamFrame, TrainingRule, TrainingStream
+from icdc_ros.ros.sync import TimeSynchronizer
+from icdc_ros.utils import InputError, atomic_path, atomic_write_text, check_output_path, logger
+
+
+@dataclass
+class GeneratedPair:
+    """A pair written to the dataset: its manifest entry, the matches, and both frames."""
+    entry: dict
+    result: PairResult
+    frame_i: Frame
+    frame_j: Frame
+
+
+class CorrespondenceGenerator:
+    """Frames in → pairs written (see module docstring). Never raises on a bad pair: it is counted."""
+
+    def __init__(self, data_dir: Path, source: PairSource, rule: TrainingRule | None = None):
+        self.data_dir, self.source, self.rule = Path(data_dir), source, rule or TrainingRule()
+        self.streams: dict[str, TrainingStream] = {}
+        self.counts: Counter = Counter()
+        self.drops: Counter = Counter()
+        self.valid_ratio_sum = 0.0
+        self.t0 = time.monotonic()
+
+    def add(self, frame: Frame) -> list[GeneratedPair]:
+        stream = self.streams.setdefault(frame.place, TrainingStream(self.rule))
+        pairs = stream.add(StreamFrame(frame.name, frame.traj, frame.stamp_ns, frame.T_w_c, frame))
+        if isinstance(self.source, HomographySource):  # R2D2's baseline: each reference with itself
+            pairs = [(s, s) for s in ([StreamFrame(frame.name, frame.traj, frame.stamp_ns, frame.T_w_c, frame)]
+                                      if stream.last_was_reference else [])]
+        return self._write(pairs)
+
+    def flush(self) -> list[GeneratedPair]:
+        if isinstance(self.source, HomographySource):
+            return []
+        return self._write([p for place in sorted(self.streams) for p in self.streams[place].flush()])
+
+    def _write(self, pairs) -> list[GeneratedPair]:
+        out = []
+        for a, b in pairs:
+            fi, fj = a.payload, b.payload
+            try:
+                r = self.source.correspond(fi, fj)
+                if not len(r.matches):
+                    self.drops[r.reason or "empty"] += 1
+                    continue
+                intra = fi.traj == fj.traj
+                for f in (fi, fj):
+                    write_frame(self.data_dir, f.name, f.image, f.camera.K, f.T_w_c)
+                entry = write_pair(self.data_dir, fi.name, fj.name, r.matches, intra, self.source.name,
+                                   r.loop_err_px, r.depth_err_m, extra={"valid_ratio": round(r.valid_ratio, 5)})
+            except (ValueError, OSError) as exc:  # InputError is a ValueError
+                self.drops[f"error: {type(exc).__name__}"] += 1
+                logger.warning("pair %s – %s dropped: %s", fi.name, fj.name, exc)
+                continue
+            self.counts["intra" if intra else "cross"] += 1
+            self.valid_ratio_sum += r.valid_ratio
+            out.append(GeneratedPair(entry, r, fi, fj))
+        return out
+
+    @property
+    def pairs(self) -> int:
+        return self.counts["intra"] + self.counts["cross"]
+
+    def report(self) -> dict:
+        stream_stats: Counter = Counter()
+        for s in self.streams.values():
+            stream_stats.update(s.stats)
+        dt = max(time.monotonic() - self.t0, 1e-9)
+        return {"source": self.source.name, "pairs": self.pairs, "intra": self.counts["intra"],
+                "cross": self.counts["cross"], "pairs_per_s": self.pairs / dt,
+                "mean_valid_ratio": self.valid_ratio_sum / max(self.pairs, 1), "drops": dict(self.drops),
+                "stream": dict(stream_stats), "rule": vars(self.rule)}
+
+
+# --- frames from bags (the twin's input; the node gets the same from topics) -------------------------
+
+def frame_from_messages(traj: str, place: str, stamp_ns: int, image, info, pose, depth=None, depth_info=None) -> Frame:
+    """A generator Frame from decoded image, camera_info, pose (+ 32FC1 depth, its camera_info) messages."""
+    cam = bagio.camera_from_info(info)
+    depth_arr = None if depth is None else bagio.image_from_msg(depth)
+    if depth_arr is not None and depth_arr.dtype != np.float32:
+        raise InputError(f"{traj}: depth must be 32FC1 z-depth in metres, got encoding {depth.encoding}")
+    dcam = bagio.camera_from_info(depth_info) if depth_info is not None else None
+    if depth_arr is not None and dcam is None:
+        dcam = cam if depth_arr.shape == (cam.height, cam.width) else cam.scaled(
+            depth_arr.shape[1] / cam.width, depth_arr.shape[0] / cam.height)
+    fid = getattr(image.header, "frame_id", "") or f"{traj}_cam0"
+    camname = "cam1" if fid.endswith("_cam1") else "cam0"
+    return Frame(bagio.frame_identity(traj, camname, stamp_ns), bagio.pose_from_msg(pose), cam,
+                 bagio.image_from_msg(image), depth_arr, dcam, place)
+
+
+def bag_frames(bag: Path, pose_topic: str = "camera/pose", depth_topic: str | None = None) -> Iterator[Frame]:
+    """Frames of a bag's cam0 in stamp order (exact-stamp sync of image, camera_info, pose [, depth])."""
+    traj = bagio.bag_trajectory(bag)
+    place = str(bagio.domain_labels(bag).get("place", ""))
+    slots = {"image": "camera/image_raw", "info": "camera/camera_info", "pose": pose_topic}
+    if depth_topic:
+        slots["depth"] = depth_topic
+    by_topic = {bagio.topic(traj, t): s for s, t in slots.items()}
+    ready: list[Frame] = []
+    sync = TimeSynchronizer(list(slots), lambda st, msgs: ready.append(frame_from_messages(
+        traj, place, st, msgs["image"], msgs["info"], msgs["pose"], msgs.get("depth"))))
+    for m in bagio.iter_bag(bag, topics=list(by_topic)):
+        msg = m.decode()
+        sync.add(by_topic[m.topic], bagio.stamp_ns_of(msg.header), msg)
+        yield from ready
+        ready.clear()
+
+
+# --- CLI ------------------------------------------------------------------------------------------------
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--bags", nargs="+", required=True, help="bag directories (or folders of bags), fed in order")
+    parser.add_argument("--source", required=True, help=" | ".join(SOURCES))
+    parser.add_argument("--out", type=Path, required=True, help="dataset directory DATA_DIR (DESIGN §5)")
+    parser.add_argument("--alpha-px", type=float, default=ALPHA_PX, help="loop-consistency threshold (px)")
+    parser.add_argument("--beta-m", type=float, default=BETA_M, help="depth-consistency threshold (m)")
+    parser.add_argument("--pose-topic", default=None,
+                        help="pose topic suffix (default: ground_truth/pose for --source truth, else camera/pose)")
+    parser.add_argument("--ref-spacing-m", type=float, default=TrainingRule.ref_spacing_m)
+    parser.add_argument("--max-distance-m", type=float, default=TrainingRule.max_distance_m)
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing DATA_DIR")
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from icdc_ros.data.player import find_bags
+
+    bags, errors = find_bags(args.bags)
+    if errors or not bags:
+        raise InputError("; ".join(errors) or f"no bags in {args.bags}")
+    check_output_path(args.out, args.overwrite)
+    source = make_source(args.source, args.alpha_px, args.beta_m)
+    truth = args.source == "truth"
+    pose_topic = args.pose_topic or ("ground_truth/pose" if truth else "camera/pose")
+    rule = TrainingRule(ref_spacing_m=args.ref_spacing_m, max_distance_m=args.max_distance_m)
+    with atomic_path(args.out) as tmp:
+        tmp.mkdir(parents=True)
+        gen = CorrespondenceGenerator(tmp, source, rule)
+        with tqdm(desc="correspondences", unit="frame") as bar:
+            for bag in bags:
+                for frame in bag_frames(bag, pose_topic, "ground_truth/depth" if truth else None):
+                    gen.add(frame)
+                    bar.update()
+                    bar.set_postfix(pairs=gen.pairs, refresh=False)
+            gen.flush()
+        report = gen.report()
+        report["bags"] = [str(b) for b in bags]
+        atomic_write_text(tmp / "report.json", json.dumps(report, indent=1))
+    logger.info("%s: %d pairs (%d intra, %d cross), drops %s", args.out, report["pairs"], report["intra"],
+                report["cross"], report["drops"] or "none")
+    print(json.dumps({k: report[k] for k in ("source", "pairs", "intra", "cross", "drops")}))
+    return 0

@@ -1,0 +1,185 @@
+"""Correspondence sources (truth, depth:DIR, nerf, sparse map, homography), the twin on every source,
+and the core's bad-input behaviour."""
+from __future__ import annotations
+
+import importlib.machinery
+import json
+import sys
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from icdc_ros.cli import main as icdc
+from icdc_ros.correspondence import dense_correspondences
+from icdc_ros.correspondence.generate import bag_frames
+from icdc_ros.correspondence.quality import score_matches, true_targets
+from icdc_ros.correspondence.sources import (DenseDepthSource, FileDepth, HomographySource, NerfDepth,
+                                             SparseMapSource, make_source, truth_depth)
+from icdc_ros.features.dataset import CorrespondenceDataset
+from icdc_ros.geometry.poses import invert
+from icdc_ros.utils import InputError
+
+REPO = Path(__file__).resolve().parents[1]
+BAG = REPO / "bags" / "P1" / "P1_dusk"
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return list(bag_frames(BAG, "ground_truth/pose", "ground_truth/depth"))[:6]
+
+
+def write_depth_dir(root: Path, frames, scale: int = 1) -> Path:
+    for f in frames:
+        d = f.depth[::scale, ::scale]
+        cam = f.camera.scaled(1 / scale)
+        path = root / f"{f.name}.npy"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.save(path, d)
+        (path.parent / "intrinsics.json").write_text(json.dumps(dict(width=cam.width, height=cam.height, fx=cam.fx,
+                                                                     fy=cam.fy, cx=cam.cx, cy=cam.cy)))
+    return root
+
+
+def test_depth_dir_equals_truth_and_rescales(frames, tmp_path):
+    truth = DenseDepthSource("truth", truth_depth).correspond(frames[0], frames[2])
+    files = DenseDepthSource("depth", FileDepth(write_depth_dir(tmp_path / "full", frames))).correspond(frames[0], frames[2])
+    np.testing.assert_array_equal(files.matches, truth.matches)
+    half = DenseDepthSource("depth", FileDepth(write_depth_dir(tmp_path / "half", frames, 2)))
+    r = half.correspond(frames[0], frames[2])  # depth at half scale, matches in image pixels
+    gt = true_targets(frames[0].depth, frames[2].depth, frames[0].camera.K, frames[2].camera.K,
+                      frames[0].T_w_c, frames[2].T_w_c)
+    s = score_matches(r.matches, gt)
+    assert r.matches[:, :2].max() > 150 and s["within_2px"] > 0.9
+    missing = DenseDepthSource("depth", FileDepth(tmp_path / "full"))
+    frames_b = type(frames[0])(**{**vars(frames[0]), "name": "P1_dusk/cam0/1"})
+    assert missing.correspond(frames_b, frames[1]).reason.startswith("no depth")
+
+
+def test_nerf_source_through_the_renderer_contract(frames):
+    calls = []
+
+    class Fake:
+        def __init__(self, traj):
+            self.traj = traj
+
+        def render_depth(self, T_w_c, camera):
+            calls.append((self.traj, camera.width))
+            f = next(f for f in frames if np.allclose(f.T_w_c, T_w_c))
+            return f.depth + 0.01  # a renderer with a 1 cm bias
+
+    src = DenseDepthSource("nerf", NerfDepth(Path("/nowhere"), loader=lambda d, traj: Fake(traj)))
+    r = src.correspond(frames[0], frames[2])
+    assert len(r.matches) > 1000 and calls == [("P1_dusk", 200), ("P1_dusk", 200)]
+    assert np.abs(r.depth_err_m).max() <= 0.15
+
+
+def build_sparse_map(map_dir: Path, frames, n_points: int = 400) -> dict:
+    from icdc_ros.sfm.triangulate import build_reconstruction  # the maps engineer's model writer
+
+    rng = np.random.default_rng(0)
+    f0 = frames[0]
+    ok = np.argwhere(np.isfinite(f0.depth) & (f0.depth < 60))
+    pick = ok[rng.choice(len(ok), n_points, replace=False)]
+    X = (f0.camera.unproject(pick[:, ::-1].astype(float), f0.depth[pick[:, 0], pick[:, 1]]) @ f0.T_w_c[:3, :3].T
+         + f0.T_w_c[:3, 3])
+    kps, tracks = [], [[] for _ in range(n_points)]
+    for i, f in enumerate(frames):
+        T = invert(f.T_w_c)
+        uv, z = f.camera.project(X @ T[:3, :3].T + T[:3, 3])
+        vis = (z > 0) & f.camera.in_image(np.nan_to_num(uv, nan=-9))
+        d = np.full(n_points, np.nan)
+        r, c = np.rint(uv[vis, 1]).astype(int), np.rint(uv[vis, 0]).astype(int)
+        d[vis] = f.depth[r, c]
+        vis &= np.abs(d - z) < 0.3  # seen (not occluded) in this frame
+        kps.append(uv[vis])
+        for k, p in enumerate(np.flatnonzero(vis)):
+            tracks[p].append((i, k))
+    keep = [k for k in range(n_points) if len(tracks[k]) >= 2]
+    rec = build_reconstruction([f.name for f in frames], [f.camera for f in frames], [1] * len(frames),
+                               np.stack([f.T_w_c for f in frames]), kps, X[keep], [np.array(tracks[k]) for k in keep])
+    (map_dir / "joint").mkdir(parents=True)
+    rec.write(str(map_dir / "joint"))
+    return {"points": len(keep)}
+
+
+def test_sparse_map_source(frames, tmp_path):
+    pytest.importorskip("pycolmap")
+    info = build_sparse_map(tmp_path / "map", frames)
+    src = SparseMapSource(tmp_path / "map")
+    r = src.correspond(frames[0], frames[2])
+    assert 20 < len(r.matches) <= info["points"]
+    assert np.abs(r.loop_err_px).max() < 1e-3  # projections = observed keypoints (exact synthetic map)
+    gt = true_targets(frames[0].depth, frames[2].depth, frames[0].camera.K, frames[2].camera.K,
+                      frames[0].T_w_c, frames[2].T_w_c)
+    # the rest lie where the strict oracle (0.5 px / 5 cm) has no target: depth edges
+    assert score_matches(r.matches, gt)["within_1px"] > 0.85
+    other = type(frames[0])(**{**vars(frames[0]), "name": "P1_dusk/cam0/1"})
+    assert "not in the sparse map" in src.correspond(other, frames[1]).reason
+
+
+def test_homography_source_and_make_source(frames):
+    r = HomographySource().correspond(frames[0], frames[0])
+    assert r.matches.shape == (200 * 100, 4) and (r.matches[:, :2] == r.matches[:, 2:]).all()
+    for bad in ("nerf", "depth:", "sparse", "truth:x", "warpc"):
+        with pytest.raises(InputError, match="--source"):
+            make_source(bad)
+    with pytest.raises(InputError, match="does not exist"):
+        make_source("depth:/nonexistent/dir")
+
+
+def test_twin_builds_a_dataset_for_every_source(frames, tmp_path, monkeypatch):
+    depth_dir = tmp_path / "depth"
+    all_frames = list(bag_frames(BAG, "camera/pose", "ground_truth/depth"))
+    write_depth_dir(depth_dir, all_frames)
+    build_sparse_map(tmp_path / "map", all_frames)
+    fake = types.ModuleType("icdc_ros.nerf.render")  # the NeRF engineer's contract, faked with true depth
+    fake.__spec__ = importlib.machinery.ModuleSpec("icdc_ros.nerf.render", None)
+    by_pose = {f.T_w_c.tobytes(): f.depth for f in all_frames}
+    fake.load_renderer = lambda nerf_dir, traj: types.SimpleNamespace(
+        render_depth=lambda T, cam: by_pose.get(np.asarray(T, np.float64).tobytes()))
+    monkeypatch.setitem(sys.modules, "icdc_ros.nerf.render", fake)
+    counts = {}
+    for spec in ("truth", f"depth:{depth_dir}", f"sparse:{tmp_path / 'map'}", "homography", "nerf:/x"):
+        out = tmp_path / spec.split(":")[0] / "data"
+        assert icdc(["correspondences", "--bags", str(BAG), "--source", spec, "--out", str(out),
+                     "--ref-spacing-m", "12"]) == 0
+        rep = json.loads((out / "report.json").read_text())
+        counts[spec.split(":")[0]] = rep
+        ds = CorrespondenceDataset([out])
+        assert len(ds) == rep["pairs"]
+        if rep["pairs"]:
+            s = ds.load(0)
+            assert s.source == spec.split(":")[0] and s.image_i.shape == (100, 200)
+    assert counts["truth"]["pairs"] > 10 and counts["depth"]["pairs"] == counts["truth"]["pairs"]
+    assert counts["sparse"]["pairs"] > 0 and counts["homography"]["pairs"] == counts["truth"]["stream"]["references"]
+    assert counts["nerf"]["pairs"] == counts["depth"]["pairs"]
+    assert icdc(["correspondences", "--bags", str(BAG), "--source", "truth", "--out",
+                 str(tmp_path / "truth" / "data")]) == 2  # exists: refused without --overwrite
+
+
+# --- the core's bad input ----------------------------------------------------------------------------
+
+def test_core_bad_input(frames):
+    f0, f1 = frames[0], frames[1]
+    K, D = f0.camera.K, f0.depth
+    with pytest.raises(ValueError, match="depth_i.*uint16"):
+        dense_correspondences(np.nan_to_num(D * 1000).astype(np.uint16), D, K, K, f0.T_w_c, f1.T_w_c)
+    with pytest.raises(ValueError, match="depth_j.*H×W"):
+        dense_correspondences(D, D[None], K, K, f0.T_w_c, f1.T_w_c)
+    T_nan = f1.T_w_c.copy()
+    T_nan[0, 3] = np.nan
+    with pytest.raises(ValueError, match="T_w_j.*NaN"):
+        dense_correspondences(D, D, K, K, f0.T_w_c, T_nan)
+    with pytest.raises(ValueError, match="K_i"):
+        dense_correspondences(D, D, np.zeros((3, 3)), K, f0.T_w_c, f1.T_w_c)
+    with pytest.raises(ValueError, match="beta_m"):
+        dense_correspondences(D, D, K, K, f0.T_w_c, f1.T_w_c, beta_m=-1)
+    behind = f0.T_w_c.copy()
+    behind[:3, :3] = behind[:3, :3] @ np.diag([-1.0, 1.0, -1.0])  # J looks backwards: no overlap
+    r = dense_correspondences(D, D, K, K, f0.T_w_c, behind)
+    assert r.stats["kept"] == 0 and len(r.matches) == 0 and "no overlap" in r.reason
+    assert np.isnan(r.aflow).all()
+    empty = dense_correspondences(np.full_like(D, np.nan), D, K, K, f0.T_w_c, f1.T_w_c)
+    assert empty.reason == "no valid depth in depth_i"
