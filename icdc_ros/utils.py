@@ -10,6 +10,8 @@ from pathlib import Path
 from typing import Iterator
 
 logger = logging.getLogger("icdc_ros")
+_UMASK = os.umask(0)
+os.umask(_UMASK)
 
 
 def setup_logging(level: int = logging.INFO) -> None:
@@ -32,6 +34,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, 0o666 & ~_UMASK)  # mkstemp creates 0600; give the file the mode open() would
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

@@ -86,3 +86,21 @@ def test_failed_write_leaves_nothing(tmp_path):
 def test_not_a_bag_is_a_clear_error(tmp_path):
     with pytest.raises(InputError, match="not a rosbag2"):
         list(bagio.iter_bag(tmp_path))
+
+
+def test_absent_topic_yields_nothing(tmp_path):
+    bag = tmp_path / "A"
+    write_small_bag(bag)
+    assert list(bagio.iter_bag(bag, topics=["/A/camera1/image_raw"])) == []
+
+
+def test_atomic_write_gives_normal_file_mode(tmp_path):
+    import os
+    import stat
+
+    from icdc_ros.utils import atomic_write_text
+
+    atomic_write_text(tmp_path / "x.txt", "hi")
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE(os.stat(tmp_path / "x.txt").st_mode) == 0o666 & ~umask

@@ -275,7 +275,10 @@ def iter_bag(path: Path, topics: Iterable[str] | None = None) -> Iterator[BagMes
     """Messages of a bag in log-time order, raw (CDR bytes); a damaged bag raises InputError naming it."""
     reader = open_bag(path)
     try:
-        conns = [c for c in reader.connections if topics is None or c.topic in set(topics)]
+        wanted = None if topics is None else set(topics)
+        conns = [c for c in reader.connections if wanted is None or c.topic in wanted]
+        if wanted is not None and not conns:
+            return  # none of the requested topics is in this bag (rosbags reads *all* for an empty list)
         try:
             for conn, stamp, data in reader.messages(connections=conns):
                 yield BagMessage(conn.topic, conn.msgtype, int(stamp), bytes(data))
