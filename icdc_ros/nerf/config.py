@@ -1,0 +1,88 @@
+"""Training/rendering configuration of block NeRFs (one dataclass; its hash names compatible weights)."""
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, fields
+
+from icdc_ros.utils import InputError
+
+
+@dataclass(frozen=True)
+class NerfConfig:
+    # blocks (paper: ≈ 64 m between the farthest frames, +20 % buffer per dimension)
+    block_size_m: float = 64.0
+    block_buffer: float = 0.2
+    min_frames: int = 5
+    min_points: int = 50
+    # normalisation (paper: drop points > 64 m, unit box 3 m, nested boxes up to ×64, 128 steps/axis)
+    max_point_distance_m: float = 64.0
+    unit_box_m: float = 3.0
+    cascades: int = 7                 # boxes ×1 … ×64
+    grid_resolution: int = 32         # occupancy cells per axis per box (paper/instant-ngp: 128; CPU: 32)
+    # field (sized so that one block's fp16 weights are ≈ 0.4 MB)
+    hash_levels: int = 12
+    hash_log2_size: int = 13
+    hash_features: int = 2
+    hash_base_res: int = 16           # cells per axis of the ×64 box, coarsest level
+    hash_max_res: int = 4096          # finest level (192 m / 4096 ≈ 5 cm)
+    hidden: int = 64
+    geo_features: int = 15
+    # sampling
+    sampler: str = "occupancy"        # occupancy (grid-pruned proposal + importance) | naive (64 uniform in disparity)
+    n_candidates: int = 64            # proposal samples per ray, log-spaced, pruned by the occupancy grid
+    n_fine: int = 32                  # importance samples per ray (these carry the gradients)
+    n_naive: int = 64
+    near_m: float = 0.5
+    far_m: float = 100.0
+    opacity_threshold: float = 0.5
+    occupancy_threshold: float = 0.01  # a cell is occupied when its opacity over one cell exceeds this
+    grid_update_every: int = 16
+    grid_decay: float = 0.95
+    # training
+    rays_per_step: int = 512
+    depth_rays_per_step: int = 128
+    lr: float = 1e-2
+    depth_weight: float = 0.05        # DS-NeRF ray-termination cross-entropy
+    depth_l1_weight: float = 0.5      # relative L1 on the expected depth of keypoint rays
+    depth_sigma_rel: float = 0.01     # σ of the keypoint depth prior: rel · z + abs
+    depth_sigma_abs_m: float = 0.03
+    runs: int = 1                     # runs per try, each on a slightly transformed scene (paper: several)
+    max_tries: int = 3                # tries (of `runs` runs) before the block is abandoned
+    keypoint_error_threshold_m: float = 1.0  # a run is good when its mean keypoint depth error is below this
+    collapse_ratio: float = 0.2       # collapse: median rendered keypoint depth < ratio · median keypoint depth
+    check_every: int = 100
+    checkpoint_every_s: float = 30.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.sampler not in ("occupancy", "naive"):
+            raise InputError(f"nerf config: sampler must be 'occupancy' or 'naive', got {self.sampler!r}")
+        if not (0 < self.opacity_threshold < 1):
+            raise InputError(f"nerf config: opacity_threshold must be in (0, 1), got {self.opacity_threshold}")
+        if self.block_size_m <= 0 or self.block_buffer < 0:
+            raise InputError("nerf config: block_size_m must be > 0 and block_buffer >= 0")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "NerfConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise InputError(f"nerf config: unknown keys {sorted(unknown)}")
+        return cls(**d)
+
+    def field_hash(self) -> str:
+        """Hash of the options that shape the weights file (a checkpoint must match it to load)."""
+        keys = ("cascades", "grid_resolution", "hash_levels", "hash_log2_size", "hash_features", "hash_base_res",
+                "hash_max_res", "hidden", "geo_features")
+        return sha256_json({k: getattr(self, k) for k in keys})[:16]
+
+    def hash(self) -> str:
+        return sha256_json(self.to_dict())[:16]
+
+
+def sha256_json(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()

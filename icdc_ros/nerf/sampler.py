@@ -1,0 +1,203 @@
+"""Ray sampling and volume rendering along z-depth parameterised rays.
+
+A ray is (o_n, d_n) in normalised coordinates with x_n(t) = o_n + t · d_n and t the z-depth in metres
+(d_n = s · R · R_w_c · (x, y, 1)). Intervals [e_i, e_i+1] carry one density σ_i (per normalised unit)
+evaluated at their midpoint: α_i = 1 − exp(−σ_i |d_n| Δt_i), T_i = Π_{j<i} (1 − α_j), w_i = T_i α_i.
+
+Samplers (``NerfConfig.sampler``):
+- ``occupancy``: ``n_candidates`` log-spaced proposal intervals, pruned by the cascaded occupancy grid
+  (empty cells are skipped: no field evaluation there), densities of the occupied ones from the same
+  field without gradient; then ``n_fine`` + 1 interval edges importance-sampled from those weights, where
+  the field is evaluated with gradient and rendered (the proposal pass of mip-NeRF 360 with the field
+  as its own proposal, and instant-ngp's grid to skip empty space).
+- ``naive``: one pass of ``n_naive`` samples uniform in disparity (DESIGN §9 baseline).
+
+Depth (``depth``): the z-depth where the accumulated opacity first reaches ``opacity_threshold``,
+interpolated exactly inside its interval for piecewise-constant density:
+t = e_i + ln(T_i / (1 − thr)) / (σ_i |d_n|); NaN when the ray is not absorbed. ``depth_expected`` is
+the weighted mean depth Σ w_i t_i / Σ w_i (NaN where Σ w_i < thr), reported for comparison.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from icdc_ros.nerf.config import NerfConfig
+from icdc_ros.nerf.field import NerfField
+
+
+class OccupancyGrid:
+    """Cascaded occupancy grid: box k (k < C) has half-size 2^k / 2 and R³ cells; a point uses the
+    smallest box that contains it. Cells never seen by a training camera stay empty."""
+
+    def __init__(self, cascades: int, res: int, threshold: float = 0.01, decay: float = 0.95, device="cpu"):
+        self.C, self.R, self.threshold, self.decay = cascades, res, threshold, decay
+        self.density = torch.full((cascades, res ** 3), 1e3, device=device)
+        self.visible = torch.ones(cascades, res ** 3, dtype=torch.bool, device=device)
+        self.occ = torch.ones(cascades, res ** 3, dtype=torch.bool, device=device)
+        g = torch.stack(torch.meshgrid(*[torch.arange(res, device=device)] * 3, indexing="ij"), -1).reshape(-1, 3)
+        self._cells = g.float()  # R³×3 (i, j, k) index order x, y, z
+        self.updates = 0
+
+    def half(self, k: int) -> float:
+        return 2.0 ** k / 2
+
+    def centers(self, k: int) -> torch.Tensor:
+        return ((self._cells + 0.5) / self.R * 2 - 1) * self.half(k)
+
+    def _index(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        m = x.abs().amax(-1).clamp_min(1e-9)
+        k = torch.ceil(torch.log2(2 * m)).clamp_min(0)
+        inside = k < self.C
+        k = k.clamp_max(self.C - 1).long()
+        scale = torch.pow(2.0, k.float()) / 2
+        ijk = ((x / scale[..., None] + 1) / 2 * self.R).floor().long().clamp(0, self.R - 1)
+        flat = (ijk[..., 0] * self.R + ijk[..., 1]) * self.R + ijk[..., 2]
+        return k, flat, inside
+
+    def lookup(self, x: torch.Tensor) -> torch.Tensor:
+        k, flat, inside = self._index(x)
+        return self.occ[k, flat] & inside
+
+    def set_visibility(self, origins_n: torch.Tensor, R_n_c: torch.Tensor, K: torch.Tensor, wh: tuple[int, int],
+                       max_depth_n: float) -> None:
+        """Cells whose centre projects into some training camera (normalised camera poses) within depth."""
+        W, H = wh
+        for k in range(self.C):
+            X = self.centers(k)
+            vis = torch.zeros(len(X), dtype=torch.bool, device=X.device)
+            for o, R in zip(origins_n, R_n_c):
+                Xc = (X - o) @ R   # camera frame (R columns = camera axes in normalised frame; scaled)
+                z = Xc[:, 2]
+                u = K[0, 0] * Xc[:, 0] / z.clamp_min(1e-9) + K[0, 2]
+                v = K[1, 1] * Xc[:, 1] / z.clamp_min(1e-9) + K[1, 2]
+                cell = 2 * self.half(k) / self.R
+                pad = cell * K[0, 0] / z.clamp_min(1e-9)   # a cell's footprint in pixels
+                vis |= (z > -cell) & (z < max_depth_n) & (u > -0.5 - pad) & (u < W - 0.5 + pad) \
+                    & (v > -0.5 - pad) & (v < H - 0.5 + pad)
+            self.visible[k] = vis
+        self.occ &= self.visible
+
+    @torch.no_grad()
+    def update(self, field: NerfField, chunk: int = 1 << 16) -> None:
+        """EMA-max update of every cell's density at a jittered point inside it (inner-box cells skipped)."""
+        for k in range(self.C):
+            X = self.centers(k)
+            cell = 2 * self.half(k) / self.R
+            X = X + (torch.rand_like(X) - 0.5) * cell
+            need = self.visible[k].clone()
+            if k > 0:
+                need &= X.abs().amax(-1) > self.half(k - 1)
+            idx = torch.nonzero(need).squeeze(1)
+            sig = torch.zeros(len(X), device=X.device)
+            for s in range(0, len(idx), chunk):
+                sig[idx[s:s + chunk]] = field.density(X[idx[s:s + chunk]])
+            self.density[k] = torch.where(need, torch.maximum(self.density[k] * self.decay, sig), self.density[k])
+            self.occ[k] = (1 - torch.exp(-self.density[k] * cell) > self.threshold) & self.visible[k]
+        self.updates += 1
+
+    def occupied_share(self) -> float:
+        return float(self.occ.float().mean())
+
+    def state(self) -> dict:
+        return {"density": self.density.clone(), "visible": self.visible.clone(), "occ": self.occ.clone()}
+
+    def load_state(self, st: dict) -> None:
+        self.density, self.visible, self.occ = st["density"].float(), st["visible"].bool(), st["occ"].bool()
+
+    def packed_bits(self) -> torch.Tensor:
+        return torch.from_numpy(np.packbits(self.occ.cpu().numpy().reshape(-1)))
+
+    def load_bits(self, bits: torch.Tensor) -> None:
+        occ = np.unpackbits(bits.numpy())[: self.C * self.R ** 3].astype(bool).reshape(self.C, -1)
+        self.occ = torch.from_numpy(occ).to(self.density.device)
+        self.visible = self.occ.clone()
+
+
+def ray_far(o_n: torch.Tensor, d_n: torch.Tensor, half: float, far_m: float) -> torch.Tensor:
+    """z-depth where the ray leaves the outermost box (capped at far_m)."""
+    with torch.no_grad():
+        d = torch.where(d_n.abs() < 1e-12, torch.full_like(d_n, 1e-12), d_n)
+        t = ((torch.sign(d) * half - o_n) / d).amin(-1)
+    return t.clamp(max=far_m)
+
+
+def _sample_pdf(edges: torch.Tensor, w: torch.Tensor, n: int, stratified: bool) -> torch.Tensor:
+    """n sorted samples per ray from the piecewise-constant pdf ∝ w over bins [edges_i, edges_i+1]."""
+    pdf = w / w.sum(-1, keepdim=True)
+    cdf = torch.cat([torch.zeros_like(pdf[:, :1]), torch.cumsum(pdf, -1)], -1).clamp(max=1)
+    if stratified:
+        u = (torch.arange(n, device=w.device) + torch.rand(len(w), n, device=w.device)) / n
+    else:
+        u = ((torch.arange(n, device=w.device) + 0.5) / n).expand(len(w), n)
+    u = u.contiguous()
+    i = torch.searchsorted(cdf.contiguous(), u, right=True).clamp(1, cdf.shape[-1] - 1)
+    c0, c1 = cdf.gather(1, i - 1), cdf.gather(1, i)
+    e0, e1 = edges.gather(1, i - 1), edges.gather(1, i)
+    f = ((u - c0) / (c1 - c0).clamp_min(1e-12)).clamp(0, 1)
+    return e0 + f * (e1 - e0)
+
+
+def composite(sigma: torch.Tensor, edges: torch.Tensor, dn: torch.Tensor, thr: float):
+    """Weights and crossing depth of intervals [edges_i, edges_i+1] with densities sigma (R×K)."""
+    dt = edges[:, 1:] - edges[:, :-1]
+    tau = sigma * dt * dn[:, None]
+    alpha = 1 - torch.exp(-tau)
+    T_incl = torch.exp(-torch.cumsum(tau, -1))
+    T = torch.cat([torch.ones_like(T_incl[:, :1]), T_incl[:, :-1]], -1)
+    w = T * alpha
+    crossed = T_incl <= 1 - thr
+    has = crossed.any(-1)
+    i = torch.argmax(crossed.int(), -1, keepdim=True)
+    Ti, si = T.gather(1, i), sigma.gather(1, i) * dn[:, None]
+    s = (torch.log(Ti.clamp_min(1e-12) / (1 - thr)) / si.clamp_min(1e-12)).clamp_min(0)
+    s = torch.minimum(s, dt.gather(1, i))
+    depth = torch.where(has, (edges.gather(1, i) + s).squeeze(1), torch.full_like(has, float("nan"), dtype=edges.dtype))
+    return w, depth
+
+
+def render_rays(field: NerfField, grid: OccupancyGrid | None, cfg: NerfConfig, o_n: torch.Tensor, d_n: torch.Tensor,
+                train: bool = False) -> dict[str, torch.Tensor]:
+    """Render R rays; returns depth (crossing), depth_expected, rgb (R×C), acc, weights, edges, mids."""
+    R = len(o_n)
+    dn = d_n.norm(dim=-1)
+    near = torch.full((R,), cfg.near_m, device=o_n.device)
+    far = torch.maximum(ray_far(o_n, d_n, field.half_extent, cfg.far_m), near * 1.01)
+    if cfg.sampler == "naive":
+        n = cfg.n_naive
+        u = (torch.arange(n + 1, device=o_n.device) / n).expand(R, n + 1)
+        if train:
+            u = torch.cat([u[:, :1], (u[:, 1:-1] + (torch.rand(R, n - 1, device=o_n.device) - 0.5) / n), u[:, -1:]], 1)
+        edges = 1 / (1 / near[:, None] * (1 - u) + 1 / far[:, None] * u)   # uniform in disparity
+    else:
+        n = cfg.n_candidates
+        u = (torch.arange(n + 1, device=o_n.device) / n).expand(R, n + 1)
+        if train:
+            u = u + (torch.rand(R, 1, device=o_n.device) - 0.5) / n
+            u = u.clamp(0, 1)
+        ce = near[:, None] * torch.pow((far / near)[:, None], u)             # log-spaced proposal edges
+        cm = 0.5 * (ce[:, 1:] + ce[:, :-1])
+        with torch.no_grad():
+            x = o_n[:, None] + cm[..., None] * d_n[:, None]
+            occ = grid.lookup(x) if grid is not None else torch.ones_like(cm, dtype=torch.bool)
+            sig = torch.zeros_like(cm)
+            if occ.any():
+                sig[occ] = field.density(x[occ])
+            wc, _ = composite(sig, ce, dn, cfg.opacity_threshold)
+            pdf = wc + occ * (0.01 / n) + 1e-5
+        edges = _sample_pdf(ce, pdf, cfg.n_fine + 1, stratified=train).detach()
+        edges, _ = torch.sort(edges, -1)
+    mids = 0.5 * (edges[:, 1:] + edges[:, :-1])
+    x = o_n[:, None] + mids[..., None] * d_n[:, None]
+    dirs = (d_n / dn[:, None])[:, None].expand_as(x)
+    sigma, rgb = field(x.reshape(-1, 3), dirs.reshape(-1, 3))
+    sigma, rgb = sigma.reshape(mids.shape), rgb.reshape(*mids.shape, -1)
+    w, depth = composite(sigma, edges, dn, cfg.opacity_threshold)
+    acc = w.sum(-1)
+    color = (w[..., None] * rgb).sum(1) + (1 - acc)[:, None] * torch.sigmoid(field.background)[None]
+    expected = (w * mids).sum(-1) / acc.clamp_min(1e-9)
+    expected = torch.where(acc >= cfg.opacity_threshold, expected, torch.full_like(expected, math.nan))
+    return {"depth": depth, "depth_expected": expected, "rgb": color, "acc": acc, "weights": w, "edges": edges,
+            "mids": mids}

@@ -1,0 +1,452 @@
+"""``icdc train-nerf``: one hash-grid NeRF per block per trajectory, photometric + sparse depth loss.
+
+Depth supervision (DS-NeRF style) at the map points each training frame sees: (1) DS-NeRF's ray-
+termination loss — the cross-entropy between the rendered weights w_i and the Gaussian N(z, σ²)
+integrated over each interval (σ = depth_sigma_rel · z + depth_sigma_abs_m) — which concentrates the
+termination distribution at the point so that the 0.5-opacity crossing (what we render) lands on it; and
+(2) a relative L1 on the expected depth, |E[t] − z| / z, which gives a gradient even when no sample
+interval covers z yet (early training, missed proposals). Relative, because map points range 1–64 m.
+
+Restarts (paper): each try trains ``runs`` runs on slightly transformed scenes and keeps the run with the
+lowest mean keypoint depth error; when none is below ``keypoint_error_threshold_m`` all are discarded and
+the block retrains; after ``max_tries`` the block is abandoned (status + reason in its manifest). A run
+whose loss turns NaN, or that collapses (median rendered keypoint depth < collapse_ratio · median keypoint
+depth, i.e. density piled up at the camera), fails and is restarted. Checkpoints are atomic and periodic;
+a rerun resumes. ``--shard i/N`` trains the blocks j with j mod N = i (any scheduler can run shards).
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from icdc_ros.geometry.poses import camera_center
+from icdc_ros.nerf import manifest as mf
+from icdc_ros.nerf.blocks import Block, make_blocks
+from icdc_ros.nerf.config import NerfConfig, sha256_json
+from icdc_ros.nerf.field import NerfField
+from icdc_ros.nerf.inputs import (Frames, bag_digest, find_model, load_frames, model_digest,
+                                  read_map_observations)
+from icdc_ros.nerf.normalize import SceneTransform, drop_far_points, fit_transform, share_inside_box
+from icdc_ros.nerf.sampler import OccupancyGrid, render_rays
+from icdc_ros.utils import InputError, logger
+
+
+def device() -> torch.device:
+    """CUDA when present; on CPU, intra-op threads = $ICDC_TORCH_THREADS (default 1): on the shared 2-core
+    machine one thread ran a training step 4-10x faster than two (OpenMP spinning under contention)."""
+    import os
+
+    if torch.cuda.is_available():
+        return torch.device("cuda")
+    torch.set_num_threads(max(1, int(os.environ.get("ICDC_TORCH_THREADS", "1"))))
+    return torch.device("cpu")
+
+
+# --- rays --------------------------------------------------------------------------------------------
+
+def camera_rays(T_w_c: np.ndarray, cam, uv: np.ndarray, tf: SceneTransform) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised (o_n, d_n) of pixels uv (N×2) so that x_n = o_n + z · d_n at z-depth z (metres)."""
+    d_c = np.stack([(uv[:, 0] - cam.cx) / cam.fx, (uv[:, 1] - cam.cy) / cam.fy, np.ones(len(uv))], -1)
+    d_n = tf.apply_dir(d_c @ T_w_c[:3, :3].T)
+    o_n = np.broadcast_to(tf.apply(T_w_c[None, :3, 3]), d_n.shape)
+    return o_n, d_n
+
+
+@dataclass
+class RaySet:
+    o: torch.Tensor      # N×3
+    d: torch.Tensor      # N×3
+    target: torch.Tensor  # N×C colour in [0, 1] or N depth (metres)
+
+
+def pixel_rays(fr: Frames, idx: list[int], tf: SceneTransform, dev) -> RaySet:
+    os, ds, cs = [], [], []
+    for i in idx:
+        cam, img = fr.cameras[i], fr.images[i]
+        uv = cam.pixel_grid().reshape(-1, 2)
+        o, d = camera_rays(fr.T_w_c[i], cam, uv, tf)
+        os.append(o), ds.append(d)
+        cs.append((img.reshape(len(uv), -1).astype(np.float32) / 255.0))
+    cat = lambda a: torch.from_numpy(np.concatenate(a).astype(np.float32)).to(dev)  # noqa: E731
+    return RaySet(cat(os), cat(ds), cat(cs))
+
+
+def keypoint_depths(fr: Frames, idx: list[int], cfg: NerfConfig) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    """Per frame (i, uv, z-depth) of its map points, points > max_point_distance_m from the camera dropped."""
+    out = []
+    for i in idx:
+        if i not in fr.obs:
+            continue
+        uv, X = fr.obs[i]
+        T = fr.T_w_c[i]
+        keep = drop_far_points(X, np.broadcast_to(T[:3, 3], X.shape), cfg.max_point_distance_m)
+        z = ((X - T[:3, 3]) @ T[:3, :3])[:, 2]
+        keep &= (z > cfg.near_m) & fr.cameras[i].in_image(uv)
+        if keep.any():
+            out.append((i, uv[keep], z[keep]))
+    return out
+
+
+def keypoint_rays(fr: Frames, kps, tf: SceneTransform, dev) -> RaySet:
+    os, ds, zs = [], [], []
+    for i, uv, z in kps:
+        o, d = camera_rays(fr.T_w_c[i], fr.cameras[i], uv, tf)
+        os.append(o), ds.append(d), zs.append(z)
+    cat = lambda a: torch.from_numpy(np.concatenate(a).astype(np.float32)).to(dev)  # noqa: E731
+    return RaySet(cat(os), cat(ds), cat(zs))
+
+
+# --- losses ------------------------------------------------------------------------------------------
+
+def depth_losses(out: dict, z: torch.Tensor, cfg: NerfConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """(DS-NeRF termination cross-entropy, relative L1 of the expected depth) for keypoint rays."""
+    e, w = out["edges"], out["weights"]
+    sig = (cfg.depth_sigma_rel * z + cfg.depth_sigma_abs_m)[:, None]
+    cdf = 0.5 * (1 + torch.erf((e - z[:, None]) / (sig * math.sqrt(2))))
+    g = cdf[:, 1:] - cdf[:, :-1]
+    mass = g.sum(-1, keepdim=True)
+    ok = mass.squeeze(1) > 1e-3
+    ce = -(g / mass.clamp_min(1e-9) * torch.log(w + 1e-6)).sum(-1)
+    ce = (ce * ok).sum() / ok.sum().clamp_min(1)
+    expected = (w * out["mids"]).sum(-1) / w.sum(-1).clamp_min(1e-3)
+    l1 = ((expected - z).abs() / z).mean()
+    return ce, l1
+
+
+@torch.no_grad()
+def render_batched(field, grid, cfg, o, d, chunk: int = 8192) -> dict[str, torch.Tensor]:
+    outs = [render_rays(field, grid, cfg, o[s:s + chunk], d[s:s + chunk], train=False) for s in range(0, len(o), chunk)]
+    return {k: torch.cat([x[k] for x in outs]) for k in ("depth", "depth_expected", "rgb", "acc")}
+
+
+def keypoint_error(field, grid, cfg, kr: RaySet, n: int = 2000, seed: int = 0) -> tuple[float, float]:
+    """(mean |crossing depth − z| in metres, NaN counted as |z|; median rendered / median z)."""
+    g = torch.Generator().manual_seed(seed)
+    sel = torch.randperm(len(kr.o), generator=g)[:n].to(kr.o.device)
+    out = render_batched(field, grid, cfg, kr.o[sel], kr.d[sel])
+    z, dep = kr.target[sel], out["depth"]
+    err = torch.where(torch.isnan(dep), z, (dep - z).abs())
+    med = torch.nanmedian(torch.where(torch.isnan(dep), torch.zeros_like(dep), dep)) / z.median()
+    return float(err.mean()), float(med)
+
+
+# --- one block -----------------------------------------------------------------------------------------
+
+class RunFailed(Exception):
+    pass
+
+
+def make_grid(cfg: NerfConfig, fr: Frames, idx: list[int], tf: SceneTransform, dev) -> OccupancyGrid | None:
+    if cfg.sampler != "occupancy":
+        return None
+    grid = OccupancyGrid(cfg.cascades, cfg.grid_resolution, cfg.occupancy_threshold, cfg.grid_decay, dev)
+    grid.density.zero_()
+    cam = fr.cameras[idx[0]]
+    o = torch.tensor(np.stack([tf.apply(fr.T_w_c[i][None, :3, 3])[0] for i in idx]), dtype=torch.float32, device=dev)
+    A = torch.tensor(np.stack([tf.R @ fr.T_w_c[i][:3, :3] for i in idx]), dtype=torch.float32, device=dev)
+    grid.set_visibility(o, A, torch.tensor(cam.K, dtype=torch.float32), (cam.width, cam.height), cfg.far_m * tf.scale)
+    return grid
+
+
+def make_optimizer(field: NerfField, cfg: NerfConfig) -> torch.optim.Optimizer:
+    return torch.optim.Adam([{"params": [field.grid.table], "eps": 1e-15},
+                             {"params": [p for n, p in field.named_parameters() if n != "grid.table"],
+                              "weight_decay": 1e-6}], lr=cfg.lr, betas=(0.9, 0.99))
+
+
+def train_run(cfg: NerfConfig, fr: Frames, idx: list[int], kps, tf: SceneTransform, budget_s: float, seed: int,
+              ckpt: "Checkpointer", state: dict | None, desc: str) -> dict:
+    """Train one run for ``budget_s`` seconds of training time; returns its weights and keypoint error."""
+    dev = device()
+    torch.manual_seed(seed)
+    channels = 1 if fr.images[idx[0]].ndim == 2 else fr.images[idx[0]].shape[2]
+    field = NerfField(cfg, channels).to(dev)
+    grid = make_grid(cfg, fr, idx, tf, dev)
+    opt = make_optimizer(field, cfg)
+    step, elapsed = 0, 0.0
+    if state is not None:
+        field.load_state_dict(state["field"])
+        opt.load_state_dict(state["optim"])
+        if grid is not None:
+            grid.load_state(state["grid"])
+        step, elapsed = int(state["step"]), float(state["elapsed_s"])
+    px = pixel_rays(fr, idx, tf, dev)
+    kr = keypoint_rays(fr, kps, tf, dev)
+    gen = torch.Generator(device=dev).manual_seed(seed + step)
+    bar = tqdm(total=int(budget_s), initial=int(elapsed), unit="s", desc=desc, leave=False)
+    last_ckpt = time.monotonic()
+    while elapsed < budget_s:
+        t0 = time.perf_counter()
+        for group in opt.param_groups:
+            group["lr"] = cfg.lr * 0.1 ** (elapsed / budget_s)
+        pi = torch.randint(0, len(px.o), (cfg.rays_per_step,), generator=gen, device=dev)
+        ki = torch.randint(0, len(kr.o), (cfg.depth_rays_per_step,), generator=gen, device=dev)
+        o = torch.cat([px.o[pi], kr.o[ki]])
+        d = torch.cat([px.d[pi], kr.d[ki]])
+        out = render_rays(field, grid, cfg, o, d, train=True)
+        nb = cfg.rays_per_step
+        l_rgb = torch.mean((out["rgb"][:nb] - px.target[pi]) ** 2)
+        kout = {k: out[k][nb:] for k in ("edges", "weights", "mids")}
+        ce, l1 = depth_losses(kout, kr.target[ki], cfg)
+        loss = l_rgb + cfg.depth_weight * ce + cfg.depth_l1_weight * l1
+        if not torch.isfinite(loss):
+            bar.close()
+            raise RunFailed(f"loss became {loss.item()} at step {step}")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        if grid is not None and step >= 32 and step % cfg.grid_update_every == 0:
+            grid.update(field)
+        if step % cfg.check_every == 0 and step >= 2 * cfg.check_every:
+            _, med_ratio = keypoint_error(field, grid, cfg, kr, n=512, seed=step)
+            if med_ratio < cfg.collapse_ratio:
+                bar.close()
+                raise RunFailed(f"collapse at step {step}: median rendered keypoint depth is {med_ratio:.2f} × "
+                                f"the map's (density piled up at the camera)")
+        dt = time.perf_counter() - t0
+        elapsed += dt
+        bar.update(int(elapsed) - bar.n)
+        if step % 10 == 0:
+            bar.set_postfix(step=step, psnr=f"{-10 * math.log10(max(l_rgb.item(), 1e-10)):.1f}", l1=f"{l1.item():.3f}")
+        if time.monotonic() - last_ckpt > cfg.checkpoint_every_s:
+            ckpt.save_run({"field": field.state_dict(), "optim": opt.state_dict(),
+                           "grid": grid.state() if grid is not None else {}, "step": step, "elapsed_s": elapsed})
+            last_ckpt = time.monotonic()
+    bar.close()
+    err, med_ratio = keypoint_error(field, grid, cfg, kr)
+    if med_ratio < cfg.collapse_ratio:
+        raise RunFailed(f"collapse: median rendered keypoint depth {med_ratio:.2f} × the map's")
+    return {"field": {k: v.detach().cpu() for k, v in field.state_dict().items()},
+            "occupancy": grid.packed_bits() if grid is not None else torch.zeros(0, dtype=torch.uint8),
+            "keypoint_error_m": err, "steps": step, "elapsed_s": elapsed, "channels": channels,
+            "it_per_s": step / max(elapsed, 1e-9)}
+
+
+class Checkpointer:
+    """Atomic, periodic checkpoint of a block's training: finished runs' results + the current run's state."""
+
+    def __init__(self, path: Path, provenance: str):
+        self.path, self.provenance = Path(path), provenance
+        self.data: dict = {"provenance": provenance, "runs": [], "current": None, "position": [0, 0]}
+
+    def load(self) -> None:
+        if self.path.is_file():
+            d = mf.load_tensors(self.path, "NeRF checkpoint")
+            if d.get("provenance") != self.provenance:
+                raise InputError(f"checkpoint {self.path} is from other inputs or another config "
+                                 f"(provenance {d.get('provenance')} ≠ {self.provenance}); remove it or pass --overwrite")
+            self.data = d
+            logger.info("resuming %s: try/run %s, %d finished run(s)", self.path.name, d["position"], len(d["runs"]))
+
+    def save_run(self, current: dict) -> None:
+        self.data["current"] = current
+        mf.save_tensors(self.path, self.data)
+
+    def finish_run(self, result: dict, position: list[int]) -> None:
+        self.data["runs"].append(result)
+        self.data["current"] = None
+        self.data["position"] = position
+        mf.save_tensors(self.path, self.data)
+
+
+def train_block(cfg: NerfConfig, fr: Frames, blk: Block, held_out: set[int], minutes: float, out_dir: Path,
+                provenance: str, base: dict) -> dict:
+    """Train (or abandon) one block; writes block_<k>.pt and block_<k>.json; returns the manifest."""
+    idx = [i for i in blk_frames(fr, blk.training) if i not in held_out]
+    man = dict(base, format=mf.FORMAT, block=blk.to_dict(), name=blk.name, provenance=provenance,
+               config=cfg.to_dict(), config_hash=cfg.hash(), field_hash=cfg.field_hash(),
+               frames=[fr.names[i] for i in idx],
+               designated=[fr.names[i] for i in blk_frames(fr, blk.designated)],
+               held_out=[fr.names[i] for i in blk_frames(fr, blk.training) if i in held_out],
+               minutes_per_run=minutes)
+    kps = keypoint_depths(fr, idx, cfg)
+    n_pts = int(sum(len(z) for _, _, z in kps))
+
+    def abandon(reason: str) -> dict:
+        logger.warning("%s/%s abandoned: %s", fr.traj, blk.name, reason)
+        man.update(status="abandoned", reason=reason)
+        mf.write_json(out_dir / f"{blk.name}.json", man)
+        return man
+
+    if len(idx) < cfg.min_frames:
+        return abandon(f"too few training frames ({len(idx)} < min_frames {cfg.min_frames})")
+    if n_pts < cfg.min_points:
+        return abandon(f"too few map points within {cfg.max_point_distance_m} m of their camera "
+                       f"({n_pts} < min_points {cfg.min_points})")
+    X = np.concatenate([fr.obs[i][1][drop_far_points(fr.obs[i][1], np.broadcast_to(fr.T_w_c[i][:3, 3], fr.obs[i][1].shape),
+                                                      cfg.max_point_distance_m)] for i, _, _ in kps])
+    base_tf = fit_transform(X, cfg.unit_box_m)
+    Xn = base_tf.apply(X)
+    man["points"] = n_pts
+    man["share_inside_box"] = {f"x{2 ** k}": share_inside_box(Xn, 2 ** k) for k in range(cfg.cascades)}
+    logger.info("%s/%s: %d training frames, %d map points, %.0f %% inside the ×16 box (paper: ~80 %%)",
+                fr.traj, blk.name, len(idx), n_pts, 100 * man["share_inside_box"]["x16"])
+    ckpt = Checkpointer(out_dir / f"{blk.name}.ckpt.pt", provenance)
+    ckpt.load()
+    rng = np.random.default_rng(cfg.seed + 1000 * blk.index)
+    transforms = [base_tf] + [base_tf.jittered(rng) for _ in range(cfg.runs * cfg.max_tries - 1)]
+    runs_log = []
+    for tr in range(cfg.max_tries):
+        results = []
+        for r in range(cfg.runs):
+            k = tr * cfg.runs + r
+            tf = transforms[k]
+            done = [x for x in ckpt.data["runs"] if x["position"] == [tr, r]]
+            if done:
+                res = done[0]
+            else:
+                state = ckpt.data["current"] if ckpt.data["position"] == [tr, r] else None
+                ckpt.data["position"] = [tr, r]
+                try:
+                    res = train_run(cfg, fr, idx, kps, tf, minutes * 60, cfg.seed + k, ckpt, state,
+                                    f"{fr.traj}/{blk.name} try {tr} run {r}")
+                    res["failure"] = ""
+                except RunFailed as exc:
+                    logger.warning("%s/%s try %d run %d failed: %s", fr.traj, blk.name, tr, r, exc)
+                    res = {"keypoint_error_m": math.inf, "failure": str(exc)}
+                res["position"] = [tr, r]
+                res["transform"] = torch.tensor(tf.matrix())
+                ckpt.finish_run(res, [tr, r + 1] if r + 1 < cfg.runs else [tr + 1, 0])
+            results.append((res, tf))
+            runs_log.append({"try": tr, "run": r, "keypoint_error_m": float(res["keypoint_error_m"]),
+                             "failure": res.get("failure", ""), "steps": int(res.get("steps", 0)),
+                             "it_per_s": float(res.get("it_per_s", 0.0))})
+        man["runs"] = runs_log
+        best, tf = min(results, key=lambda x: x[0]["keypoint_error_m"])
+        if best["keypoint_error_m"] < cfg.keypoint_error_threshold_m:
+            sha = mf.save_tensors(out_dir / f"{blk.name}.pt", {
+                "field": {k: (v.half() if v.is_floating_point() else v) for k, v in best["field"].items()},
+                "occupancy": best["occupancy"], "channels": torch.tensor(best["channels"])})
+            man.update(status="trained", reason="", transform=tf.to_dict(), weights=f"{blk.name}.pt",
+                       weights_sha256=sha, keypoint_error_m=float(best["keypoint_error_m"]),
+                       steps=int(best["steps"]), it_per_s=float(best["it_per_s"]), channels=int(best["channels"]))
+            mf.write_json(out_dir / f"{blk.name}.json", man)
+            ckpt.path.unlink(missing_ok=True)
+            return man
+        logger.warning("%s/%s try %d: best mean keypoint depth error %.2f m ≥ threshold %.2f m; retraining",
+                       fr.traj, blk.name, tr, best["keypoint_error_m"], cfg.keypoint_error_threshold_m)
+    ckpt.path.unlink(missing_ok=True)
+    return abandon(f"no run under the keypoint depth error threshold {cfg.keypoint_error_threshold_m} m after "
+                   f"{cfg.max_tries} tries of {cfg.runs} run(s): " +
+                   "; ".join(f"{x['keypoint_error_m']:.2f} m{' (' + x['failure'] + ')' if x['failure'] else ''}"
+                             for x in runs_log))
+
+
+def blk_frames(fr: Frames, cam0_idx: list[int]) -> list[int]:
+    """Frame indices (both cameras) whose stamp is that of one of the given cam0 frames."""
+    c0 = fr.cam0_index()
+    stamps = {int(fr.stamps_ns[c0[j]]) for j in cam0_idx}
+    return [i for i in range(len(fr)) if int(fr.stamps_ns[i]) in stamps]
+
+
+# --- the trajectory level ----------------------------------------------------------------------------------
+
+def partition(fr: Frames, cfg: NerfConfig, holdout_every: int) -> tuple[list[Block], set[int]]:
+    """Blocks over the cam0 camera centres and the held-out frame indices (every N-th cam0 stamp)."""
+    c0 = fr.cam0_index()
+    blocks = make_blocks(np.stack([camera_center(fr.T_w_c[i]) for i in c0]), cfg.block_size_m, cfg.block_buffer)
+    held = set(blk_frames(fr, [j for j in range(len(c0)) if holdout_every > 0 and j % holdout_every == holdout_every - 1]))
+    return blocks, held
+
+
+def parse_shard(text: str | None) -> tuple[int, int]:
+    if not text:
+        return 0, 1
+    try:
+        i, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise InputError(f"--shard must be i/N (e.g. 0/4), got {text!r}") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise InputError(f"--shard {text}: need 0 <= i < N")
+    return i, n
+
+
+def provenance_of(cfg: NerfConfig, bag_hash: str, map_hash: str, holdout_every: int, minutes: float) -> str:
+    return sha256_json({"config": cfg.to_dict(), "bag": bag_hash, "map": map_hash, "holdout_every": holdout_every,
+                        "minutes": minutes})[:16]
+
+
+def train(bags: list[Path], map_dir: Path, out: Path, cfg: NerfConfig, minutes: float, holdout_every: int = 0,
+          shard: tuple[int, int] = (0, 1), overwrite: bool = False) -> list[dict]:
+    """Train every block of every bag's trajectory that belongs to ``shard``; returns their manifests."""
+    model = find_model(map_dir)
+    obs = read_map_observations(model)
+    map_hash = model_digest(model)
+    jobs = []
+    for bag in bags:
+        fr = load_frames(Path(bag), obs)
+        prov = provenance_of(cfg, bag_digest(bag), map_hash, holdout_every, minutes)
+        blocks, held = partition(fr, cfg, holdout_every)
+        tdir = mf.traj_dir(out, fr.traj)
+        part_path = tdir / "blocks.json"
+        if part_path.is_file():
+            old = mf.read_json(part_path, "NeRF partition")
+            if old.get("provenance") != prov and not overwrite:
+                raise InputError(f"{part_path}: blocks of {fr.traj} were trained from other inputs or another config "
+                                 f"(provenance {old.get('provenance')} ≠ {prov}): stale; pass --overwrite to retrain")
+            if old.get("provenance") != prov:
+                for p in tdir.glob("block_*"):
+                    p.unlink()
+        c0 = fr.cam0_index()
+        designated = {}
+        for b in blocks:
+            for i in blk_frames(fr, b.designated):
+                designated[fr.names[i]] = b.name
+        mf.write_json(part_path, {"format": mf.FORMAT, "traj": fr.traj, "provenance": prov, "bag": str(bag),
+                                  "bag_digest": bag_digest(bag), "map": str(model), "map_digest": map_hash,
+                                  "config": cfg.to_dict(), "holdout_every": holdout_every, "frames": fr.names,
+                                  "designated": designated, "held_out": [fr.names[i] for i in sorted(held)],
+                                  "blocks": [b.to_dict() for b in blocks], "cam0_frames": [fr.names[i] for i in c0]})
+        jobs += [(fr, b, held, prov, tdir, str(bag)) for b in blocks]
+    manifests = []
+    for j, (fr, b, held, prov, tdir, bag) in enumerate(jobs):
+        if j % shard[1] != shard[0]:
+            continue
+        path = tdir / f"{b.name}.json"
+        if path.is_file():
+            old = mf.read_json(path, "block manifest")
+            if old.get("provenance") == prov and old.get("status") in ("trained", "abandoned"):
+                logger.info("%s/%s already %s; skipped", fr.traj, b.name, old["status"])
+                manifests.append(old)
+                continue
+        manifests.append(train_block(cfg, fr, b, held, minutes, tdir, prov, {"traj": fr.traj, "bag": bag}))
+    return manifests
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--bags", nargs="+", required=True, type=Path, metavar="BAG", help="trajectory bags (one domain each)")
+    parser.add_argument("--map", required=True, type=Path, metavar="MAP_DIR", help="map (MAP_DIR/joint COLMAP model)")
+    parser.add_argument("--out", required=True, type=Path, metavar="NERF_DIR")
+    parser.add_argument("--minutes", type=float, default=3.0, help="training budget per block run (minutes)")
+    parser.add_argument("--holdout-every", type=int, default=0, metavar="N",
+                        help="hold every N-th frame out of training (listed in the manifest); 0 = none")
+    parser.add_argument("--shard", metavar="i/N", help="train only blocks j with j mod N = i")
+    parser.add_argument("--config", type=Path, metavar="JSON", help="NerfConfig overrides (JSON object)")
+    parser.add_argument("--overwrite", action="store_true", help="retrain stale blocks (other inputs/config)")
+
+
+def load_config(path: Path | None) -> NerfConfig:
+    if path is None:
+        return NerfConfig()
+    return NerfConfig.from_dict(mf.read_json(path, "NeRF config"))
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.minutes <= 0:
+        raise InputError("--minutes must be > 0")
+    if args.holdout_every < 0 or args.holdout_every == 1:
+        raise InputError("--holdout-every must be 0 (none) or >= 2")
+    mans = train(args.bags, args.map, args.out, load_config(args.config), args.minutes, args.holdout_every,
+                 parse_shard(args.shard), args.overwrite)
+    for m in mans:
+        logger.info("%s/%s: %s %s", m["traj"], m["name"], m["status"], m.get("reason") or
+                    f"keypoint depth error {m.get('keypoint_error_m', float('nan')):.3f} m")
+    return 0

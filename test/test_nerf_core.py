@@ -1,0 +1,230 @@
+"""Block NeRFs: blocks, normalisation, field, crossing depth, training/rendering/eval on a tiny block of
+the committed sample bag (seconds of training, loose bounds), provenance, bad input.
+
+The map here is the TEST stand-in built from the bag's ground-truth depth (icdc_ros.nerf.testmap)."""
+from __future__ import annotations
+
+import json
+import math
+import pickle
+from argparse import Namespace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from icdc_ros.nerf import manifest as mf
+from icdc_ros.nerf.blocks import block_for_position, make_blocks
+from icdc_ros.nerf.config import NerfConfig
+from icdc_ros.nerf.evaluate import depth_metrics
+from icdc_ros.nerf.field import HashGrid
+from icdc_ros.nerf.normalize import fit_transform, share_inside_box
+from icdc_ros.nerf.sampler import OccupancyGrid, composite
+from icdc_ros.utils import InputError
+
+REPO = Path(__file__).resolve().parents[1]
+BAG = REPO / "bags" / "P1" / "P1_sunny"
+TINY = NerfConfig(hash_levels=6, hash_log2_size=10, hidden=16, grid_resolution=16, rays_per_step=256,
+                  depth_rays_per_step=128, n_candidates=32, n_fine=16, check_every=20, max_tries=1,
+                  keypoint_error_threshold_m=50.0)
+MINUTES = 0.2
+pytestmark = pytest.mark.timeout(300)
+
+
+def test_blocks_partition_revisits_and_buffer():
+    x = np.r_[np.linspace(0, 130, 60), np.linspace(130, 0, 30)[1:]]   # out and back: a revisit
+    C = np.stack([x, np.zeros_like(x), np.zeros_like(x)], -1)
+    blocks = make_blocks(C, 64.0, 0.2)
+    assert len(blocks) == 3
+    owner = {}
+    for b in blocks:
+        P = C[b.designated]
+        assert P[:, 0].max() - P[:, 0].min() <= 64.0 + 1e-9
+        assert set(b.designated) <= set(b.training)
+        assert len(b.training) > len(b.designated) or len(blocks) == 1
+        for i in b.designated:
+            assert i not in owner
+            owner[i] = b.index
+    assert sorted(owner) == list(range(len(C)))          # exactly one designated block per frame
+    for j in range(60, len(C)):                          # the way back falls into the way out's blocks
+        k = int(np.argmin(np.abs(x[:60] - x[j])))
+        assert abs(x[k] - x[j]) > 1.5 or owner[j] == owner[k] or abs(x[j] - 43.3) < 3 or abs(x[j] - 86.7) < 3
+    assert block_for_position(blocks, [500.0, 0, 0]) is None
+    assert block_for_position(blocks, [10.0, 0, 0]).index == owner[0]
+
+
+def test_normalisation_median_diagonal_scale():
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(5000, 3)) * [30, 3, 1] + [100, -5, 2]
+    tf = fit_transform(X, 3.0)
+    Xn = tf.apply(X)
+    assert np.allclose(tf.apply(np.median(X, 0)[None]), 0, atol=1e-9)   # centred on the median point
+    _, _, Vt = np.linalg.svd(Xn - Xn.mean(0), full_matrices=False)
+    assert abs(abs(Vt[0] @ np.ones(3) / math.sqrt(3)) - 1) < 1e-3
+    assert tf.scale == pytest.approx(1 / 3)
+    assert np.allclose(tf.matrix()[:3, :3] @ X[0] + tf.matrix()[:3, 3], Xn[0])
+    assert 0.5 < share_inside_box(Xn, 16) <= share_inside_box(Xn, 64) == 1.0
+
+
+def test_crossing_depth_interpolated_inside_interval():
+    """A wall of density 50 from t = 10.37 m: the 0.5 crossing is 10.37 + ln 2 / 50 exactly, not a sample."""
+    edges = torch.linspace(0.5, 40, 65)[None].double()
+    mids = 0.5 * (edges[:, 1:] + edges[:, :-1])
+    # piecewise constant: intervals fully behind the wall get σ, the interval containing it the average
+    t0 = 10.37
+    frac = ((edges[:, 1:] - t0) / (edges[:, 1:] - edges[:, :-1])).clamp(0, 1)
+    sigma = 50.0 * frac
+    w, depth = composite(sigma, edges, torch.ones(1, dtype=torch.float64), 0.5)
+    assert abs(float(depth) - (t0 + math.log(2) / 50)) < 0.02
+    assert float(w.sum()) == pytest.approx(1.0, abs=1e-6)
+    assert not any(abs(float(m) - float(depth)) < 1e-3 for m in mids[0])
+    w, depth = composite(torch.zeros_like(sigma), edges, torch.ones(1, dtype=torch.float64), 0.5)
+    assert math.isnan(float(depth))                     # not absorbed → NaN
+
+
+def test_hash_grid_gradients_and_dense_levels():
+    g = HashGrid(4, 10, 2, 4, 64)
+    assert g.dense.tolist()[:1] == [True] and not g.dense.tolist()[-1]
+    u = torch.rand(100, 3)
+    out = g(u)
+    assert out.shape == (100, 8)
+    out.sum().backward()
+    assert g.table.grad.abs().sum() > 0
+    eps = 1e-5
+    assert torch.allclose(g(u), g(u + eps), atol=1e-6)  # continuous (trilinear)
+
+
+def test_occupancy_grid_lookup_cascades():
+    grid = OccupancyGrid(3, 8)
+    grid.occ[:] = False
+    grid.occ[2, 0] = True                                 # corner cell of the ×4 box
+    assert bool(grid.lookup(torch.tensor([[-1.9, -1.9, -1.9]]))[0])
+    assert not bool(grid.lookup(torch.tensor([[0.1, 0.1, 0.1]]))[0])
+    assert not bool(grid.lookup(torch.tensor([[5.0, 0, 0]]))[0])   # outside every box
+    bits = grid.packed_bits()
+    g2 = OccupancyGrid(3, 8)
+    g2.load_bits(bits)
+    assert torch.equal(g2.occ, grid.occ)
+
+
+def test_depth_metrics_nan_is_a_miss():
+    truth = np.array([5.0, 10.0, 15.0, np.nan, 30.0])
+    pred = np.array([5.05, np.nan, 15.5, 3.0, 30.0])
+    m = depth_metrics(pred, truth, 20.0)
+    assert m["pixels"] == 3 and m["coverage"] == pytest.approx(2 / 3)
+    assert m["within_15cm"] == pytest.approx(1 / 3)
+    assert m["median_abs_m"] == pytest.approx(0.275)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    from icdc_ros.nerf.testmap import write_truth_map
+    from icdc_ros.nerf.train import train
+
+    root = tmp_path_factory.mktemp("nerf")
+    write_truth_map([BAG], root / "map", per_frame=200)
+    mans = train([BAG], root / "map", root / "nerf", TINY, MINUTES, holdout_every=5, shard=(0, 2))
+    return root, mans
+
+
+def test_train_block_manifest_and_weights(trained):
+    root, mans = trained
+    assert len(mans) == 1                                  # shard 0/2 of 2 blocks
+    m = mans[0]
+    assert m["status"] == "trained", m.get("reason")
+    assert m["held_out"] and not set(m["held_out"]) & set(m["frames"])
+    assert 0.5 < m["share_inside_box"]["x16"] <= 1.0
+    w = torch.load(root / "nerf" / "P1_sunny" / "block_000.pt", weights_only=True)
+    assert w["field"]["grid.table"].dtype == torch.float16
+    assert not (root / "nerf" / "P1_sunny" / "block_000.ckpt.pt").exists()
+    part = mf.read_partition(root / "nerf", "P1_sunny")
+    assert len(part["blocks"]) == 2 and len(part["designated"]) == 50
+
+
+def test_render_depth_contract_and_outside_pose(trained):
+    from icdc_ros.nerf.render import load_renderer
+    from icdc_ros.sfm.frames import load_trajectory
+
+    root, _ = trained
+    r = load_renderer(root / "nerf", "P1_sunny")
+    tr = load_trajectory(BAG, images=False)
+    cam = tr.camera.scaled(0.25)
+    d = r.render_depth(tr.T_w_c[2], cam)
+    assert d.shape == (cam.height, cam.width) and d.dtype == np.float32
+    assert np.isfinite(d).mean() > 0.3 and np.nanmedian(d) > 1.0
+    far = tr.T_w_c[2].copy()
+    far[:3, 3] += [1000.0, 0, 0]
+    d = r.render_depth(far, cam)
+    assert np.isnan(d).all() and "outside every block" in r.last_status
+    d = r.render_depth(tr.T_w_c[-1], cam)                   # block_001 is not trained in this shard
+    assert np.isnan(d).all() and "block_001" in r.last_status
+
+
+def test_render_and_eval_cli(trained, tmp_path):
+    from icdc_ros.nerf import evaluate, render
+
+    root, _ = trained
+    out = tmp_path / "depth"
+    assert render.run(Namespace(nerf=root / "nerf", bag=BAG, out=out, frames="held-out", scale=0.5, overwrite=False)) == 0
+    files = sorted((out / "P1_sunny" / "cam0").glob("*.npy"))
+    assert len(files) == 10
+    K = json.loads((out / "P1_sunny" / "cam0" / "intrinsics.json").read_text())
+    assert (K["width"], K["height"]) == (100, 50) and np.load(files[0]).dtype == np.float32
+    with pytest.raises(InputError, match="exists"):
+        render.run(Namespace(nerf=root / "nerf", bag=BAG, out=out, frames="held-out", scale=0.5, overwrite=False))
+    rep = evaluate.evaluate(root / "nerf", BAG, tmp_path / "eval", max_frames=3)
+    s = rep["summary"]["block_000"]
+    assert s["crossing_le20m"]["coverage"] > 0.5 and s["crossing_le20m"]["median_abs_m"] < 10.0
+    assert s["psnr"] > 8
+    assert {p.name for p in (tmp_path / "eval").iterdir()} == {"report.json", "report.md", "depth.png"}
+
+
+def test_stale_provenance_refused_and_resume_skips(trained):
+    from icdc_ros.nerf.train import train
+
+    root, mans = trained
+    again = train([BAG], root / "map", root / "nerf", TINY, MINUTES, holdout_every=5, shard=(0, 2))
+    assert again[0]["weights_sha256"] == mans[0]["weights_sha256"]   # done blocks are skipped
+    with pytest.raises(InputError, match="stale"):
+        train([BAG], root / "map", root / "nerf", TINY, MINUTES * 2, holdout_every=5, shard=(0, 2))
+
+
+def test_pickle_weights_refused(trained, tmp_path):
+    import shutil
+
+    from icdc_ros.nerf.render import load_renderer
+
+    root, _ = trained
+    nerf = tmp_path / "nerf"
+    shutil.copytree(root / "nerf", nerf)
+    wpath = nerf / "P1_sunny" / "block_000.pt"
+    wpath.write_bytes(pickle.dumps({"x": Path("evil")}))           # needs code execution to unpickle
+    man = json.loads((nerf / "P1_sunny" / "block_000.json").read_text())
+    man["weights_sha256"] = mf.sha256_file(wpath)
+    (nerf / "P1_sunny" / "block_000.json").write_text(json.dumps(man))
+    with pytest.raises(InputError, match="weights_only"):
+        load_renderer(nerf, "P1_sunny")
+
+
+def test_too_few_frames_and_nan_loss_abandon(trained, tmp_path, monkeypatch):
+    from icdc_ros.nerf import train as T
+
+    root, _ = trained
+    mans = T.train([BAG], root / "map", tmp_path / "a", NerfConfig(min_frames=1000), 0.05, shard=(0, 2))
+    assert mans[0]["status"] == "abandoned" and "too few training frames" in mans[0]["reason"]
+    monkeypatch.setattr(T, "depth_losses", lambda *a: (torch.tensor(float("nan")), torch.tensor(0.0)))
+    mans = T.train([BAG], root / "map", tmp_path / "b", TINY, 0.02, shard=(0, 2))
+    assert mans[0]["status"] == "abandoned" and "loss became nan" in mans[0]["reason"]
+
+
+def test_export_transforms(trained, tmp_path):
+    from icdc_ros.nerf.export import export_transforms
+
+    root, mans = trained
+    path = export_transforms(root / "nerf", BAG, "block_000", tmp_path / "ns")
+    doc = json.loads(path.read_text())
+    assert len(doc["frames"]) == len(mans[0]["frames"])
+    T = np.array(doc["frames"][0]["transform_matrix"])
+    assert np.allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-6)
+    assert (tmp_path / "ns" / doc["frames"][0]["file_path"]).is_file()
