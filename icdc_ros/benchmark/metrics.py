@@ -94,3 +94,63 @@ def tables_markdown(agg: dict, method: str) -> str:
         lines.append(f"| {method} ({kind}) | " + " | ".join(_f(agg['table3']['cells'][r][kind]) for r in refs)
                      + f" | {_f(agg['table3']['ALL'][kind])} |")
     return "\n".join(lines) + "\n"
+
+
+# --- absolute pose (paper §IV-B, Tables IV–V) ----------------------------------------------------
+ABSOLUTE_THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))  # (metres, degrees)
+
+
+def _key(t: tuple[float, float]) -> str:
+    return f"{t[0]:g}m_{t[1]:g}deg"
+
+
+def localized_within(position_m: Sequence[float], rotation_deg: Sequence[float],
+                     thresholds=ABSOLUTE_THRESHOLDS) -> dict[str, float]:
+    """Percent of queries within each (m, deg) threshold; a failed query has inf errors (not localized)."""
+    p, r = np.asarray(position_m, np.float64), np.asarray(rotation_deg, np.float64)
+    if p.size == 0:
+        return {_key(t): float("nan") for t in thresholds}
+    return {_key(t): float(100 * np.mean((p <= t[0]) & (r <= t[1]))) for t in thresholds}
+
+
+def aggregate_absolute(errors: Mapping[tuple[str, str], tuple[Sequence[float], Sequence[float]]],
+                       thresholds=ABSOLUTE_THRESHOLDS) -> dict:
+    """``errors[(ref, query)] = (position errors m, rotation errors deg)`` per query (inf = failed).
+    Per trajectory pair the percentages; Table IV = mean over trajectory pairs (intra, cross); Table V
+    cell (reference R) = mean over query trajectories Q ≠ R (cross) and the R = Q pair (intra); ALL =
+    mean over reference trajectories — the relative benchmark's aggregation (DESIGN §6)."""
+    keys = [_key(t) for t in thresholds]
+    rows = [{"reference": ref, "query": q, "intra": ref == q, "queries": len(p), **localized_within(p, r, thresholds)}
+            for (ref, q), (p, r) in sorted(errors.items()) if len(p)]
+
+    def mean(xs):
+        xs = [x for x in xs if np.isfinite(x)]
+        return float(np.mean(xs)) if xs else float("nan")
+
+    table4 = {kind: {"trajectory_pairs": sum(x["intra"] == sel for x in rows),
+                     **{k: mean([x[k] for x in rows if x["intra"] == sel]) for k in keys}}
+              for kind, sel in (("intra", True), ("cross", False))}
+    cells = {}
+    for ref in sorted({x["reference"] for x in rows}):
+        cells[ref] = {kind: {k: mean([x[k] for x in rows if x["reference"] == ref and x["intra"] == sel]) for k in keys}
+                      for kind, sel in (("intra", True), ("cross", False))}
+    table5 = {"cells": cells, "ALL": {kind: {k: mean([c[kind][k] for c in cells.values()]) for k in keys}
+                                      for kind in ("intra", "cross")}}
+    return {"thresholds": keys, "trajectory_pairs": rows, "table4": table4, "table5": table5}
+
+
+def absolute_tables_markdown(agg: dict, method: str, title: str = "") -> str:
+    """Tables IV (intra vs cross, % within each threshold) and V (per reference trajectory, ALL)."""
+    ks = agg["thresholds"]
+    head = " / ".join(k.replace("m_", " m, ").replace("deg", "°") for k in ks)
+    t4 = agg["table4"]
+    lines = [f"## Table IV — absolute pose{title}: % localized within ({head})", "",
+             "| method | intra | cross |", "|---|---|---|",
+             f"| {method} | " + " | ".join(" / ".join(_f(t4[kind][k]) for k in ks) for kind in ("intra", "cross")) + " |", ""]
+    refs = list(agg["table5"]["cells"])
+    lines += [f"## Table V — absolute pose{title} per reference trajectory: % within ({head})", "",
+              "| method | " + " | ".join(refs) + " | ALL |", "|---" * (len(refs) + 2) + "|"]
+    for kind in ("cross", "intra"):
+        cells = [agg["table5"]["cells"][r][kind] for r in refs] + [agg["table5"]["ALL"][kind]]
+        lines.append(f"| {method} ({kind}) | " + " | ".join(" / ".join(_f(c[k]) for k in ks) for c in cells) + " |")
+    return "\n".join(lines) + "\n"

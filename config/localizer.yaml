@@ -1,0 +1,25 @@
+# localizer parameters
+# (ros2 run icdc_ros localizer --ros-args --params-file config/localizer.yaml)
+# Descriptions: icdc_ros/nodes/localizer.py (PARAMS) or `ros2 param describe`.
+localizer:
+  ros__parameters:
+    map_dir: "maps/P1/joint"            # prior map (icdc refine-map, or a reference map)
+    map_bags: []                        # the map's bags (images); [] = those in the map's report.json
+    trajectory: "query"                 # query topics /<trajectory>/camera/...
+    image_topic: "camera/image_raw"
+    camera_info_topic: "camera/camera_info"
+    extractor: "sift"                   # must be the map's extractor
+    weights: ""
+    extractor_options: ""               # JSON, e.g. '{"min_size": 200}' for R2D2 on small images
+    max_keypoints: 2048
+    k: 10                               # map images retrieved per query
+    global_descriptor: "thumbnail"      # thumbnail | torchscript:PATH (NetVLAD)
+    min_inliers: 12                     # below: failure diagnostic, no pose
+    max_error_px: 8.0
+    seed: 0
+    pose_topic: "localization/pose"
+    checkpoint_topic: "/extractor/checkpoint"
+    follow_checkpoints: true
+    swap_period_s: 0.05
+    qos_depth: 30
+    executor: "events"

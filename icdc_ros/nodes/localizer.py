@@ -1,0 +1,232 @@
+"""``localizer`` node: localizes a query trajectory's images against a prior map (DESIGN §4); twin:
+``icdc localize`` (the same ``icdc_ros.localization.localize.Localizer``).
+
+Subscribes ``/<trajectory>/<image_topic>`` + ``camera_info`` (exact stamps), publishes
+``localization/pose`` (PoseWithCovarianceStamped in ``map``, header stamp = the image's, covariance
+x y z rotX rotY rotZ from the PnP solution, ``localization/pose.py``) and one ``/diagnostics`` status
+per frame (inliers, matches, latency per stage, network); below ``min_inliers`` a failure status, not a pose.
+
+Checkpoints: follows ``checkpoint_topic`` (latched std_msgs/String JSON ``{path, step, sha256[,
+extractor]}``). A new checkpoint is loaded and the map's keypoints re-described with it in a worker
+thread that publishes nothing (rclpy's EventsExecutor can deadlock when another thread publishes while
+it spins); a timer in the executor thread swaps the (map, extractor) pair in one assignment, so every
+frame is localized with map and query descriptors of one network. A checkpoint that fails to load
+(missing file, sha256 mismatch, wrong architecture) keeps the old pair and is reported.
+No exception leaves a callback: bad input is reported on ``/diagnostics``.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import threading
+import time
+from collections import deque
+from pathlib import Path
+
+import rclpy
+from geometry_msgs.msg import PoseWithCovarianceStamped
+from rclpy.node import Node
+from sensor_msgs.msg import CameraInfo, Image
+from std_msgs.msg import String
+
+from icdc_ros.localization.localize import Localizer, make_extractor, map_images, result_record
+from icdc_ros.localization.pose import PoseConfig, PoseResult
+from icdc_ros.localization.reference_map import load_map, network_id
+from icdc_ros.ros.convert import camera_from_ros, header_stamp_ns, image_from_ros, pose_cov_to_ros
+from icdc_ros.ros.node_base import ERROR, OK, WARN, Diagnostics, Param, declare_parameters, make_executor
+from icdc_ros.ros.qos import latched_qos, reliable_qos
+from icdc_ros.ros.sync import TimeSynchronizer
+from icdc_ros.utils import InputError
+
+NODE_NAME = "localizer"
+PARAMS = {
+    "map_dir": Param("", "prior map: MAP_DIR, MAP_DIR/joint or a reference map (model/, features.h5, report.json)"),
+    "map_bags": Param([], "bags holding the map's images (global retrieval, re-describing); empty = the map's report.json"),
+    "trajectory": Param("query", "query trajectory: topics /<trajectory>/<image_topic> ..."),
+    "image_topic": Param("camera/image_raw", "query image topic under /<trajectory>/"),
+    "camera_info_topic": Param("camera/camera_info", "its camera_info under /<trajectory>/"),
+    "extractor": Param("sift", "local features (must be the map's): sift | r2d2 | r2d2_default | silk"),
+    "weights": Param("", "extractor weights (empty = the extractor's default)"),
+    "extractor_options": Param("", "JSON extractor options, e.g. {\"min_size\": 200} (R2D2 pyramid)"),
+    "max_keypoints": Param(2048, "keypoints per query image"),
+    "k": Param(10, "map images retrieved per query"),
+    "global_descriptor": Param("thumbnail", "retrieval descriptor: thumbnail | torchscript:PATH (e.g. NetVLAD)"),
+    "min_inliers": Param(PoseConfig.min_inliers, "below: a failure diagnostic, not a pose"),
+    "max_error_px": Param(PoseConfig.max_error_px, "PnP RANSAC inlier threshold (px)"),
+    "seed": Param(0, "PnP RANSAC seed"),
+    "pose_topic": Param("localization/pose", "PoseWithCovarianceStamped output (frame map)"),
+    "checkpoint_topic": Param("/extractor/checkpoint", "checkpoint announcements (latched String JSON {path, step, sha256})"),
+    "follow_checkpoints": Param(True, "re-describe the map and switch networks on a new checkpoint"),
+    "swap_period_s": Param(0.05, "how often the executor checks for a re-described map to swap in"),
+    "qos_depth": Param(30, "keep-last depth of the image subscriptions"),
+    "executor": Param("events", "executor main() spins the node in: events | single"),
+}
+
+
+class LocalizerNode(Node):
+    def __init__(self, node_name: str = NODE_NAME, **kwargs):
+        super().__init__(node_name, **kwargs)
+        self.p = p = declare_parameters(self, PARAMS)
+        self.diagnostics = Diagnostics(self)
+        self.errors: list[str] = []
+        self.results: list[tuple[str, PoseResult, str]] = []  # (frame identity, result, network id)
+        self.checkpoints: list[dict] = []                   # {sha256, step, ok, reason}
+        self.loc: Localizer | None = None
+        self._ready: tuple | None = None                     # (Localizer | None, info) from the worker
+        self._lock = threading.Lock()
+        self._worker: threading.Thread | None = None
+        self._queued: dict | None = None
+        self._done: deque[int] = deque(maxlen=1000)  # stamps already localized
+        try:
+            images = map_images(p["map_dir"], p["map_bags"] or None)
+            m = load_map(p["map_dir"], images)
+            ex = make_extractor(p["extractor"], p["weights"] or None, int(p["max_keypoints"]), p["extractor_options"])
+            cfg = PoseConfig(int(p["min_inliers"]), float(p["max_error_px"]), None, int(p["seed"]))
+            self.loc = Localizer(m, ex, network_id(p["extractor"], p["weights"] or None), cfg, int(p["k"]),
+                                 p["global_descriptor"])
+            self.get_logger().info(f"map {p['map_dir']}: {len(m)} images, {len(m.points)} points, network {self.loc.network_id}")
+        except InputError as exc:
+            self.errors.append(str(exc))
+            self.get_logger().error(str(exc))
+        self.pub = self.create_publisher(PoseWithCovarianceStamped, p["pose_topic"], reliable_qos(10))
+        traj = p["trajectory"]
+        self.sync = TimeSynchronizer(["image", "info"], lambda st, msgs: self._guard(self._on_frame, st, msgs),
+                                     queue_size=int(p["qos_depth"]))
+        q = reliable_qos(int(p["qos_depth"]))
+        for slot, cls, name in (("image", Image, p["image_topic"]), ("info", CameraInfo, p["camera_info_topic"])):
+            self.create_subscription(cls, f"/{traj}/{name}",
+                                     lambda m, s=slot: self._guard(self.sync.add, s, header_stamp_ns(m.header), m), q)
+        if p["follow_checkpoints"]:
+            self.create_subscription(String, p["checkpoint_topic"], lambda m: self._guard(self._on_checkpoint, m),
+                                     latched_qos())
+        self.create_timer(max(float(p["swap_period_s"]), 0.01), lambda: self._guard(self._swap))
+
+    @property
+    def network(self) -> str | None:
+        return None if self.loc is None else self.loc.network_id
+
+    @property
+    def busy(self) -> bool:
+        """A checkpoint is being loaded or waits to be swapped in."""
+        return self._worker is not None or self._ready is not None or self._queued is not None
+
+    def _guard(self, fn, *args) -> None:
+        try:
+            fn(*args)
+        except Exception as exc:  # noqa: BLE001 — the node must not die on one bad message
+            self.errors.append(f"{fn.__name__}: {type(exc).__name__}: {exc}")
+            self.get_logger().error(self.errors[-1], throttle_duration_sec=1.0)
+            self.diagnostics.publish(ERROR, self.errors[-1][:200])
+
+    # --- frames --------------------------------------------------------------------------------
+    def _on_frame(self, stamp_ns: int, msgs: dict) -> None:
+        name = f"{self.p['trajectory']}/cam0/{stamp_ns}"
+        if stamp_ns in self._done:
+            return  # the synchroniser may complete one stamp twice (a repeated camera_info)
+        self._done.append(stamp_ns)
+        if self.loc is None:
+            self.diagnostics.publish(ERROR, f"{name}: not localized: no usable map ({self.errors[0] if self.errors else ''})"[:300])
+            return
+        loc = self.loc  # one (map, extractor) pair for the whole frame
+        res = loc.localize(image_from_ros(msgs["image"]), camera_from_ros(msgs["info"]))
+        self.results.append((name, res, loc.network_id))
+        rec = result_record(name, res, loc.map, loc.network_id)
+        values = {"frame": name, "inliers": res.num_inliers, "matches": res.num_matches, "network": loc.network_id,
+                  **{f"latency_{k}_ms": v for k, v in rec["latency_ms"].items()}}
+        if res.ok:
+            msg = pose_cov_to_ros(res.T_w_c, res.covariance, stamp_ns)
+            self.pub.publish(msg)
+            self.diagnostics.publish(OK, f"{name}: localized ({res.num_inliers} inliers)", values)
+        else:
+            self.diagnostics.publish(WARN, f"{name}: not localized: {res.reason}", values)
+
+    # --- checkpoints ---------------------------------------------------------------------------
+    def _on_checkpoint(self, msg: String) -> None:
+        try:
+            info = json.loads(msg.data)
+            if not isinstance(info, dict) or "path" not in info:
+                raise ValueError("expected a JSON object with path, step, sha256")
+        except ValueError as exc:
+            self._report_checkpoint({"raw": msg.data[:80]}, False, f"unreadable checkpoint message: {exc}")
+            return
+        if self.loc is not None and info.get("sha256") and self.loc.network_id.endswith("@" + str(info["sha256"])[:16]):
+            return  # already on it
+        if self._worker is not None:
+            self._queued = info  # the newest wins; started when the current one is done
+            return
+        self._start_worker(info)
+
+    def _start_worker(self, info: dict) -> None:
+        base = self.loc
+        self._worker = threading.Thread(target=self._load_checkpoint, args=(base, info), daemon=True,
+                                        name="localizer-checkpoint")
+        self._worker.start()
+
+    def _load_checkpoint(self, base: Localizer | None, info: dict) -> None:
+        """Worker thread: no ROS call here (it publishes nothing)."""
+        try:
+            if base is None:
+                raise InputError("no map loaded")
+            path = Path(info["path"])
+            if not path.is_file():
+                raise InputError(f"checkpoint {path} does not exist")
+            sha = hashlib.sha256(path.read_bytes()).hexdigest()
+            if info.get("sha256") and info["sha256"] != sha:
+                raise InputError(f"checkpoint {path}: sha256 {sha[:16]}… differs from the announced {str(info['sha256'])[:16]}…")
+            name = info.get("extractor") or base.extractor.name
+            t0 = time.perf_counter()
+            ex = make_extractor(name, path, int(self.p["max_keypoints"]), self.p["extractor_options"])
+            nid = network_id(name, sha256=sha)
+            new = base.with_network(base.map.redescribed(ex, nid), ex, nid)
+            result = (new, {**info, "ok": True, "reason": "", "network": nid, "seconds": time.perf_counter() - t0})
+        except Exception as exc:  # noqa: BLE001 — reported by the executor thread, old pair kept
+            result = (None, {**info, "ok": False, "reason": f"{type(exc).__name__}: {exc}"})
+        with self._lock:
+            self._ready = result
+
+    def _swap(self) -> None:
+        """Executor thread: swap in a re-described (map, extractor) pair, or report a failed load."""
+        with self._lock:
+            ready, self._ready = self._ready, None
+        if ready is None:
+            return
+        new, info = ready
+        self._worker.join()
+        self._worker = None
+        if new is not None:
+            old, self.loc = self.network, new
+            self._report_checkpoint(info, True, f"switched from {old} to {new.network_id} (step {info.get('step')})")
+        else:
+            self._report_checkpoint(info, False, f"checkpoint {info.get('path')} failed to load, keeping "
+                                                 f"{self.network}: {info['reason']}")
+        if self._queued is not None:
+            queued, self._queued = self._queued, None
+            self._on_checkpoint(String(data=json.dumps(queued)))
+
+    def _report_checkpoint(self, info: dict, ok: bool, message: str) -> None:
+        self.checkpoints.append({**info, "ok": ok, "message": message})
+        if not ok:
+            self.errors.append(message)
+        (self.get_logger().info if ok else self.get_logger().error)(message)
+        self.diagnostics.publish(OK if ok else ERROR, message[:300], {"network": self.network, "step": info.get("step")})
+
+
+def main(args=None) -> None:
+    """``ros2 run icdc_ros localizer --ros-args --params-file config/localizer.yaml``."""
+    rclpy.init(args=args)
+    node = LocalizerNode()
+    try:
+        executor = make_executor(node.p["executor"])
+    except InputError as exc:
+        node.get_logger().error(f"{exc}; using 'single'")
+        executor = make_executor("single")
+    executor.add_node(node)
+    try:
+        executor.spin()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
