@@ -8,7 +8,7 @@ features (``--extractor``, SIFT by default; R2D2 by name) → covisible pairs fr
 mutual-NN matching (``features.matching``) + a robust essential-matrix check → tracks →
 triangulation with the poses fixed → bundle adjustment (reprojection error, Cauchy loss).
 
-GNSS anchoring (``--anchors``): ``fixed`` (default) holds the GNSS anchor frames constant: (1) BA with
+GNSS anchoring (``--anchors``; ``priors`` = pycolmap pose-prior BA with the anchors' GNSS positions as priors of σ = ``gnss_sigma_m`` and every pose free, the world roll restored from the initial orientations; measured in bench/NOTES_maps.md): ``fixed`` (default) holds the GNSS anchor frames constant: (1) BA with
 the anchor frames held fixed refines the VIO-placed frames in the GNSS world frame and cleans the
 tracks, (2) BA with every pose free (gauge held) gives the visually consistent shape, (3) one
 similarity transform fitted to all anchor positions puts it back into the world frame, so the
@@ -33,6 +33,7 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import cv2
 import h5py
 import numpy as np
 import pycolmap
@@ -63,7 +64,9 @@ class MapConfig:
     max_angle_deg: float = 45.0
     min_inliers: int = 15
     threshold_px: float = 1.5
-    anchors: str = "fixed"  # 'fixed' | 'aligned' (see the module docstring)
+    anchors: str = "fixed"  # 'fixed' | 'priors' | 'aligned' (see the module docstring)
+    gnss_sigma_m: float = 0.03  # GNSS position noise per axis, for --anchors priors
+    upsample: float = 1.0  # images resized by this before extraction (SIFT on ≤ 256 px images: 2)
     seed: int = 0
 
 
@@ -91,7 +94,10 @@ def extract_all(trajs: list[Trajectory], cfg: MapConfig) -> dict[str, dict[str, 
     feats = {}
     for t in trajs:
         for name, img in tqdm(list(zip(t.names, t.images)), desc=f"extract {t.traj}", unit="img", leave=False):
-            f = ex.extract(img)
+            up = cfg.upsample
+            f = ex.extract(cv2.resize(img, None, fx=up, fy=up, interpolation=cv2.INTER_CUBIC) if up != 1 else img)
+            if up != 1:  # back to the original pixels (centres at integers: x = (x' + 0.5) / s − 0.5)
+                f["keypoints"] = ((f["keypoints"] + 0.5) / up - 0.5).astype(np.float32)
             f["image_size"] = np.array([img.shape[1], img.shape[0]], np.int32)
             feats[name] = f
     return feats
@@ -134,14 +140,20 @@ def build_map(fr: Frames, feats: dict, verified: dict, cfg: MapConfig) -> tuple[
     log: dict = {"tracks": len(tracks), "stages": []}
     T = fr.T_init.copy()
     rec = None
-    for thr in (4.0, 2.0):  # triangulate, BA with anchors fixed; again with the refined poses
+    priors = cfg.anchors == "priors" and len(anchors) >= 3
+    for thr in (4.0, 2.0):  # triangulate, BA, filter; again re-triangulated from the refined poses
         X, kept = tri.triangulate_tracks(tracks, kps, fr.cameras, T, max_reproj_px=thr)
         rec = tri.build_reconstruction(fr.names, fr.cameras, fr.camera_ids, T, kps, X, kept)
-        st = tri.bundle_adjust(rec, anchors)
+        extra = {}
+        if priors:  # every pose free, GNSS anchor positions as priors of σ = gnss_sigma_m
+            st = tri.bundle_adjust_priors(rec, anchors, fr.T_init[anchors, :3, 3], cfg.gnss_sigma_m)
+            extra["orientation_gauge_deg"] = tri.restore_orientation(rec, fr.T_init, fr.T_init[anchors, :3, 3].mean(0))
+        else:
+            st = tri.bundle_adjust(rec, anchors)
         removed = tri.filter_observations(rec, thr)
         T = tri.poses_of(rec, len(fr.names))
-        log["stages"].append({"stage": f"anchors_fixed_{thr:g}px", "points": rec.num_points3D(),
-                              "removed_obs": removed, **asdict(st)})
+        log["stages"].append({"stage": f"anchors_{'priors' if priors else 'fixed'}_{thr:g}px", "points": rec.num_points3D(),
+                              "removed_obs": removed, **extra, **asdict(st)})
     if cfg.anchors == "aligned" and len(anchors) >= 3:
         fixed = pycolmap.Reconstruction(rec)
         st = tri.bundle_adjust(rec, fix_gauge=True)
@@ -184,8 +196,10 @@ def main(bags: list[Path], out: Path, pairs_too: bool = False, gnss_only: bool =
     cfg = cfg or MapConfig()
     out = Path(out)
     check_output_path(out, overwrite)
-    if cfg.anchors not in ("aligned", "fixed"):
-        raise InputError(f"--anchors must be aligned or fixed, not {cfg.anchors!r}")
+    if cfg.anchors not in ("aligned", "fixed", "priors"):
+        raise InputError(f"--anchors must be fixed, priors or aligned, not {cfg.anchors!r}")
+    if not cfg.gnss_sigma_m > 0 or not cfg.upsample > 0:
+        raise InputError("--gnss-sigma-m and --upsample must be positive")
     t0 = time.perf_counter()
     trajs = [load_trajectory(b, anchors_only=gnss_only) for b in tqdm(bags, desc="read bags", unit="bag", leave=False)]
     if len({t.traj for t in trajs}) != len(trajs):
@@ -225,8 +239,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--k-inter", type=int, default=5, help="nearest frames of each other trajectory per frame")
     parser.add_argument("--max-distance-m", type=float, default=15.0, help="pair distance limit (camera centres)")
     parser.add_argument("--max-angle-deg", type=float, default=45.0, help="pair viewing-direction limit")
-    parser.add_argument("--anchors", default="fixed", choices=("aligned", "fixed"),
-                        help="GNSS anchors as priors (similarity-aligned free BA) or held fixed")
+    parser.add_argument("--anchors", default="fixed", choices=("fixed", "priors", "aligned"),
+                        help="GNSS anchors held fixed in BA, tied by position priors (pycolmap pose-prior BA), "
+                             "or free BA aligned onto them by one similarity")
+    parser.add_argument("--gnss-sigma-m", type=float, default=0.03, help="GNSS position σ per axis (--anchors priors)")
+    parser.add_argument("--upsample", type=float, default=1.0, help="resize images by this before extraction")
     parser.add_argument("--seed", type=int, default=0, help="seed of the robust estimators")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing MAP_DIR")
 
@@ -234,6 +251,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     cfg = MapConfig(extractor=args.extractor, weights=args.weights, max_keypoints=args.max_keypoints,
                     k_intra=args.k_intra, k_inter=args.k_inter, max_distance_m=args.max_distance_m,
-                    max_angle_deg=args.max_angle_deg, anchors=args.anchors, seed=args.seed)
+                    max_angle_deg=args.max_angle_deg, anchors=args.anchors, gnss_sigma_m=args.gnss_sigma_m,
+                    upsample=args.upsample, seed=args.seed)
     main(args.bags, args.out, args.pairs_too, args.gnss_only, cfg, args.overwrite)
     return 0

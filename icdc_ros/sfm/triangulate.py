@@ -11,6 +11,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 import pycolmap
+from scipy.spatial.transform import Rotation
 
 from icdc_ros.geometry.camera import PinholeCamera
 from icdc_ros.geometry.poses import invert, make_pose
@@ -144,29 +145,71 @@ class BAStats:
     residuals: int
 
 
-def bundle_adjust(rec: pycolmap.Reconstruction, constant_images: Sequence[int] = (), fix_gauge: bool = False,
-                  loss: str = "cauchy", loss_scale_px: float = 1.0, max_iterations: int = 100) -> BAStats:
-    """Refine poses and points (intrinsics fixed); image indices in ``constant_images`` keep their pose.
-    ``fix_gauge`` instead holds two cameras' gauge (for a purely visual shape)."""
-    cfg = pycolmap.BundleAdjustmentConfig()
-    for iid in rec.reg_image_ids():
-        cfg.add_image(iid)
-    for cid in rec.cameras:
-        cfg.set_constant_cam_intrinsics(cid)
-    for i in constant_images:
-        cfg.set_constant_rig_from_world_pose(rec.image(int(i) + 1).frame_id)
-    if fix_gauge:
-        cfg.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+def _ba_options(loss: str, loss_scale_px: float, max_iterations: int) -> pycolmap.BundleAdjustmentOptions:
     opts = pycolmap.BundleAdjustmentOptions(print_summary=False, refine_focal_length=False,
                                             refine_extra_params=False, refine_principal_point=False)
     opts.ceres.loss_function_type = getattr(pycolmap.LossFunctionType, loss.upper())
     opts.ceres.loss_function_scale = loss_scale_px
     opts.ceres.solver_options.max_num_iterations = max_iterations
-    summary = pycolmap.create_default_bundle_adjuster(opts, cfg, rec).solve()
+    return opts
+
+
+def _ba_config(rec: pycolmap.Reconstruction) -> pycolmap.BundleAdjustmentConfig:
+    cfg = pycolmap.BundleAdjustmentConfig()
+    for iid in rec.reg_image_ids():
+        cfg.add_image(iid)
+    for cid in rec.cameras:
+        cfg.set_constant_cam_intrinsics(cid)
+    return cfg
+
+
+def _solve(adjuster: pycolmap.BundleAdjuster, rec: pycolmap.Reconstruction) -> BAStats:
+    summary = adjuster.solve()
     rec.update_point_3d_errors()
     s = summary.ceres_summary
     return BAStats(float(s.initial_cost), float(s.final_cost),
                    str(summary.termination_type).endswith("CONVERGENCE"), int(summary.num_residuals))
+
+
+def bundle_adjust(rec: pycolmap.Reconstruction, constant_images: Sequence[int] = (), fix_gauge: bool = False,
+                  loss: str = "cauchy", loss_scale_px: float = 1.0, max_iterations: int = 100) -> BAStats:
+    """Refine poses and points (intrinsics fixed); image indices in ``constant_images`` keep their pose.
+    ``fix_gauge`` instead holds two cameras' gauge (for a purely visual shape)."""
+    cfg = _ba_config(rec)
+    for i in constant_images:
+        cfg.set_constant_rig_from_world_pose(rec.image(int(i) + 1).frame_id)
+    if fix_gauge:
+        cfg.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    opts = _ba_options(loss, loss_scale_px, max_iterations)
+    return _solve(pycolmap.create_default_bundle_adjuster(opts, cfg, rec), rec)
+
+
+def bundle_adjust_priors(rec: pycolmap.Reconstruction, prior_images: Sequence[int], positions: np.ndarray,
+                         sigma_m: float, loss: str = "cauchy", loss_scale_px: float = 1.0,
+                         max_iterations: int = 100) -> BAStats:
+    """BA with every pose free and the camera centres of images ``prior_images`` (indices) tied to
+    ``positions`` (K×3, world, m) by Gaussian position priors of σ = ``sigma_m`` per axis
+    (pycolmap's pose-prior BA; reprojection residuals in px, unit weight). pycolmap first aligns the
+    model to the priors by a similarity (≈ identity when the model already lives in their frame)."""
+    priors = [pycolmap.PosePrior(position=np.asarray(x, np.float64), position_covariance=np.eye(3) * sigma_m ** 2,
+                                 coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN,
+                                 corr_data_id=rec.image(int(i) + 1).data_id)
+              for i, x in zip(prior_images, positions)]
+    adjuster = pycolmap.create_pose_prior_bundle_adjuster(_ba_options(loss, loss_scale_px, max_iterations),
+                                                          pycolmap.PosePriorBundleAdjustmentOptions(),
+                                                          _ba_config(rec), priors, rec)
+    return _solve(adjuster, rec)
+
+
+def restore_orientation(rec: pycolmap.Reconstruction, T_ref: np.ndarray, centre: np.ndarray) -> float:
+    """Rotate the whole model about ``centre`` (world, m) so that its mean camera orientation equals
+    that of ``T_ref`` (N×4×4 T_w_c of images 1…N): position priors leave the roll about a straight
+    drive unobservable. Returns the applied rotation (deg)."""
+    T = poses_of(rec, len(T_ref))
+    dR = Rotation.from_matrix(np.einsum("nij,nkj->nik", T_ref[:, :3, :3], T[:, :3, :3])).mean().as_matrix()
+    c = np.asarray(centre, np.float64)
+    rec.transform(pycolmap.Sim3d(1.0, pycolmap.Rotation3d(dR), c - dR @ c))
+    return float(np.degrees(Rotation.from_matrix(dR).magnitude()))
 
 
 def filter_observations(rec: pycolmap.Reconstruction, max_reproj_px: float) -> int:
