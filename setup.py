@@ -6,7 +6,7 @@ from setuptools import find_packages, setup
 PACKAGE = "icdc_ros"
 
 # One executable per ROS 2 node (`ros2 run icdc_ros <node>`); each node module has a main().
-NODES = ["bag_player", "correspondence_generator", "depth_renderer", "localizer"]
+NODES = ["bag_player", "correspondence_generator", "depth_renderer", "extractor_trainer", "localizer"]
 
 setup(
     name=PACKAGE,

@@ -1,0 +1,175 @@
+"""``extractor_trainer`` node: trains an extractor online as the correspondence generator fills its
+dataset; twin of ``icdc train-extractor`` (the same ``icdc_ros.features.train.Trainer``).
+
+* follows ``data_dirs``' manifests (DESIGN §5): polled every ``poll_period_s`` and at once on each
+  ``/correspondences/pairs`` announcement (std_msgs/String JSON; a ``data_dir`` key adds that dataset);
+* trains on a bounded replay buffer: the newest ``replay_size`` training pairs (held-out pairs never
+  train; they give the held-out loss);
+* one training step per timer callback (``train_period_s``), once ``min_pairs`` pairs are known;
+* every ``checkpoint_every_steps`` steps writes ``out_dir/latest.pt`` atomically and announces it on
+  ``/extractor/checkpoint`` (std_msgs/String JSON ``{path, step, sha256}``, latched) so the localizer
+  can switch; progress and skip counters on ``/diagnostics``.
+"""
+from __future__ import annotations
+
+import json
+from collections import deque
+from pathlib import Path
+
+import rclpy
+from rclpy.node import Node
+from std_msgs.msg import String
+
+from icdc_ros.features.dataset import CorrespondenceDataset
+from icdc_ros.features.train import EXTRACTORS, PRECISIONS, TrainConfig, Trainer
+from icdc_ros.ros.node_base import ERROR, OK, WARN, Diagnostics, Param, declare_parameters, make_executor
+from icdc_ros.ros.qos import latched_qos, reliable_qos
+from icdc_ros.utils import InputError
+
+NODE_NAME = "extractor_trainer"
+PARAMS = {
+    "data_dirs": Param([], "correspondence dataset directories (DESIGN §5) to follow"),
+    "out_dir": Param("checkpoints/extractor", "checkpoint directory (latest.pt = newest complete checkpoint)"),
+    "extractor": Param("r2d2", f"network to train: {' | '.join(EXTRACTORS)}"),
+    "init": Param("", "initial weights; empty = R2D2's official weights / SiLK from scratch; 'none' = random"),
+    "resume": Param(True, "continue from out_dir/latest.pt when it exists (else start afresh, replacing it)"),
+    "replay_size": Param(2000, "replay buffer: the newest this many training pairs are sampled"),
+    "min_pairs": Param(4, "start training once this many training pairs are known"),
+    "max_steps": Param(0, "stop training after this many steps (0 = never)"),
+    "checkpoint_every_steps": Param(50, "write and announce a checkpoint every this many steps"),
+    "train_period_s": Param(0.0, "pause between training steps (one step per timer callback)"),
+    "poll_period_s": Param(2.0, "period of re-reading the manifests"),
+    "diagnostics_period_s": Param(5.0, "period of the /diagnostics status"),
+    "batch": Param(0, "pairs per step (0 = the device default, train.DEVICE_DEFAULTS)"),
+    "crop": Param(0, "crop side in pixels (0 = the device default)"),
+    "lr": Param(1e-4, "Adam learning rate (naver/r2d2)"),
+    "seed": Param(0, "seed of sampling, augmentation and random initialisation"),
+    "held_out_fraction": Param(0.1, "fraction of pairs held out (by pair id hash) for the held-out loss"),
+    "val_every_steps": Param(50, "held-out loss every this many steps"),
+    "precision": Param("auto", f"{' | '.join(PRECISIONS)} (auto = bf16 only where native)"),
+    "device": Param("", "cpu | cuda (empty = cuda when present)"),
+    "mchan": Param(4, "R2D2 width without init weights (official 4)"),
+    "silk_width": Param(0.0, "SiLK width multiplier (0 = the device default: CPU 0.5, CUDA 1)"),
+    "freeze_layers": Param(0, "R2D2: freeze the first K trunk convs"),
+    "cross_peaky": Param(False, "keep L_peaky on cross-domain pairs (main-text reading)"),
+    "cross_reliability_grad": Param(False, "let the reliability learn from cross-domain pairs"),
+    "pairs_topic": Param("/correspondences/pairs", "announcements of new dataset entries (std_msgs/String JSON)"),
+    "checkpoint_topic": Param("/extractor/checkpoint", "checkpoint announcements (latched std_msgs/String JSON)"),
+}
+
+
+def config_from_params(p: dict) -> TrainConfig:
+    return TrainConfig(extractor=p["extractor"], init=p["init"] or None, steps=10 ** 12, batch=int(p["batch"]) or None,
+                       crop=int(p["crop"]) or None, lr=float(p["lr"]), seed=int(p["seed"]),
+                       held_out_fraction=float(p["held_out_fraction"]), precision=p["precision"],
+                       device=p["device"] or None, mchan=int(p["mchan"]), silk_width=float(p["silk_width"]) or None,
+                       freeze_layers=int(p["freeze_layers"]), cross_peaky=bool(p["cross_peaky"]),
+                       cross_reliability_grad=bool(p["cross_reliability_grad"]))
+
+
+class ExtractorTrainerNode(Node):
+    def __init__(self, node_name: str = NODE_NAME, **kwargs):
+        super().__init__(node_name, **kwargs)
+        self.p = declare_parameters(self, PARAMS)
+        self.diagnostics = Diagnostics(self)
+        self.errors: list[str] = []
+        self.announced: list[dict] = []
+        self.last_loss: float | None = None
+        self.val_loss: float | None = None
+        self.replay: deque[int] = deque(maxlen=max(int(self.p["replay_size"]), 1))
+        self.trainer: Trainer | None = None
+        try:
+            self.dataset = CorrespondenceDataset(self.p["data_dirs"], require=False)
+            out = Path(self.p["out_dir"])
+            self.trainer = Trainer(config_from_params(self.p), out, self.dataset, resume=bool(self.p["resume"]),
+                                   overwrite=not self.p["resume"])
+        except InputError as exc:
+            self.errors.append(str(exc))
+            self.get_logger().error(str(exc))
+        self.ckpt_pub = self.create_publisher(String, self.p["checkpoint_topic"], latched_qos())
+        self.create_subscription(String, self.p["pairs_topic"], self._on_pairs, reliable_qos(100))
+        self.create_timer(max(float(self.p["poll_period_s"]), 0.05), self._poll)
+        self._train_timer = self.create_timer(max(float(self.p["train_period_s"]), 0.0), self._train)
+        self.create_timer(max(float(self.p["diagnostics_period_s"]), 0.1), self._report)
+        self._poll()
+
+    def _on_pairs(self, msg: String) -> None:
+        try:
+            entry = json.loads(msg.data)
+        except json.JSONDecodeError:
+            self.errors.append(f"unreadable {self.p['pairs_topic']} message: {msg.data[:80]!r}")
+            return
+        if isinstance(entry, dict) and entry.get("data_dir"):
+            self.dataset.add_dir(entry["data_dir"])
+        self._poll()
+
+    def _poll(self) -> None:
+        if self.trainer is None:
+            return
+        new = self.dataset.refresh()
+        if new:
+            self.replay.extend(new)  # the trainer drops held-out pairs from the pool
+            self.trainer.set_pool(list(self.replay))
+
+    def _train(self) -> None:
+        t = self.trainer
+        if t is None or len(t.pool) < int(self.p["min_pairs"]):
+            return
+        if int(self.p["max_steps"]) and t.step >= int(self.p["max_steps"]):
+            self._train_timer.cancel()
+            return
+        if t.step == 0 and not t.history:  # the reference: held-out loss of the initial weights
+            self.val_loss = t.validate()
+        res = t.train_step(t.sample_batch(t.step + 1))
+        if res:
+            self.last_loss = res["loss"]
+        if t.step % max(int(self.p["val_every_steps"]), 1) == 0:
+            self.val_loss = t.validate()
+        if t.step % max(int(self.p["checkpoint_every_steps"]), 1) == 0:
+            self.checkpoint()
+
+    def checkpoint(self) -> dict | None:
+        """Write the checkpoint now and announce it on the checkpoint topic."""
+        if self.trainer is None:
+            return None
+        info = self.trainer.save_checkpoint()
+        msg = dict(path=info["path"], step=info["step"], sha256=info["sha256"], extractor=self.trainer.cfg.extractor)
+        self.ckpt_pub.publish(String(data=json.dumps(msg)))
+        self.announced.append(msg)
+        self.get_logger().info(f"checkpoint step {info['step']}: {info['path']}")
+        return msg
+
+    def _report(self) -> None:
+        t = self.trainer
+        values = {"pairs_known": len(self.dataset.entries) if t else 0, "train_pool": len(t.pool) if t else 0,
+                  "held_out": len(t.val_indices) if t else 0, "step": t.step if t else 0,
+                  "loss": self.last_loss, "held_out_loss": self.val_loss,
+                  "checkpoints": len(self.announced), **(dict(t.counters) if t else {}),
+                  **({f"skipped_{k}": v for k, v in self.dataset.skipped.items()} if t else {})}
+        skipped = sum(values[k] for k in values if k.startswith(("skipped_", "batches_", "pairs_t", "pairs_u")))
+        level = ERROR if t is None else WARN if self.errors or skipped else OK
+        msg = "; ".join(self.errors[-2:]) or ("training" if t and t.pool else "waiting for correspondences")
+        self.diagnostics.publish(level, msg, values)
+
+
+def main(args=None) -> None:
+    """``ros2 run icdc_ros extractor_trainer --ros-args --params-file config/extractor_trainer.yaml``."""
+    rclpy.init(args=args)
+    node = ExtractorTrainerNode()
+    executor = make_executor("single")
+    executor.add_node(node)
+    try:
+        executor.spin()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        if node.trainer is not None and node.trainer.step:
+            node.checkpoint()
+        executor.shutdown()
+        node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+
+
+if __name__ == "__main__":
+    main()
