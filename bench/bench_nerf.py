@@ -15,7 +15,6 @@ import shutil
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from icdc_ros.nerf.config import NerfConfig

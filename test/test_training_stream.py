@@ -5,7 +5,6 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
-import pytest
 
 from icdc_ros.geometry import FrameSet, make_pose, training_pairs
 from icdc_ros.geometry.training_stream import SpatialIndex, StreamFrame, TrainingRule, TrainingStream

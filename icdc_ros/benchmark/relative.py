@@ -26,7 +26,7 @@ from icdc_ros.data.poses_io import read_poses_txt
 from icdc_ros.features.matching import match_numpy
 from icdc_ros.features.registry import DEFAULT_EXTRACTOR, REGISTRY, build_extractor
 from icdc_ros.geometry.pairs import benchmark_pairs
-from icdc_ros.geometry.poses import make_pose, relative_pose, rotation_error_deg, translation_direction_error_deg
+from icdc_ros.geometry.poses import relative_pose, rotation_error_deg, translation_direction_error_deg
 from icdc_ros.sfm.frames import Trajectory, load_trajectory
 from icdc_ros.sfm.two_view import ESTIMATORS, estimate_relative_pose
 from icdc_ros.utils import InputError, atomic_path, atomic_write_text, check_output_path, logger

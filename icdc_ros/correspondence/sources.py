@@ -197,6 +197,8 @@ class SparseMapSource:
         import pycolmap
 
         path = Path(map_dir) / "joint"
+        if (path / "model").is_dir():  # icdc refine-map writes the COLMAP model to MAP_DIR/joint/model/
+            path = path / "model"
         if not path.is_dir():
             raise InputError(f"sparse source: {path} does not exist (expected a COLMAP model from icdc refine-map)")
         try:

@@ -37,7 +37,7 @@ class Frames:
 def find_model(map_dir: Path) -> Path:
     """The COLMAP model of MAP_DIR (``MAP_DIR/joint/`` or MAP_DIR itself)."""
     map_dir = Path(map_dir)
-    for cand in (map_dir / "joint", map_dir):
+    for cand in (map_dir / "joint" / "model", map_dir / "joint", map_dir):  # refine-map: joint/model/
         if any((cand / f"images{ext}").is_file() for ext in (".bin", ".txt")):
             return cand
     raise InputError(f"map {map_dir}: no COLMAP model (images.bin) in {map_dir}/joint or {map_dir}")

@@ -34,7 +34,7 @@ from rosgraph_msgs.msg import Clock
 
 from icdc_ros.data.player import ALIGN_MODES, Pacer, Player, PlayerConfig, PlayItem
 from icdc_ros.ros.convert import stamp_to_ros
-from icdc_ros.ros.node_base import (ERROR, EXECUTORS, OK, WARN, Diagnostics, Param, declare_parameters,
+from icdc_ros.ros.node_base import (ERROR, EXECUTORS, OK, WARN, Diagnostics, Param, declare_parameters, run_node,
                                     load_parameter_file, make_executor, spin_for, spin_until)
 from icdc_ros.ros.qos import PROFILES, qos_for, reliable_qos
 from icdc_ros.ros.types import msg_class
@@ -228,23 +228,7 @@ def play(executor, node: BagPlayerNode, drain_s: float = 0.5) -> int:
 
 def main(args=None) -> None:
     """``ros2 run icdc_ros bag_player --ros-args --params-file config/bag_player.yaml``."""
-    rclpy.init(args=args)
-    node = BagPlayerNode()
-    try:
-        executor = make_executor(node.p["executor"])
-    except InputError as exc:
-        node.get_logger().error(f"{exc}; using 'single'")
-        executor = make_executor("single")
-    executor.add_node(node)
-    try:
-        play(executor, node)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
+    run_node(BagPlayerNode, args, spin=play)
 
 
 # --- the CLI twin: icdc play -------------------------------------------------------------------

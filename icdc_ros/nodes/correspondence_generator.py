@@ -19,7 +19,6 @@ import time
 from collections import deque
 
 import numpy as np
-import rclpy
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2, PointField
 from geometry_msgs.msg import PoseStamped
@@ -29,10 +28,9 @@ from icdc_ros.correspondence.generate import CorrespondenceGenerator, GeneratedP
 from icdc_ros.correspondence.sources import DenseDepthSource
 from icdc_ros.geometry.training_stream import TrainingRule
 from icdc_ros.ros.convert import header_stamp_ns, stamp_to_ros
-from icdc_ros.ros.node_base import ERROR, OK, WARN, Diagnostics, Param, declare_parameters, make_executor
+from icdc_ros.ros.node_base import ERROR, OK, WARN, Diagnostics, Param, declare_parameters, run_node
 from icdc_ros.ros.qos import latched_qos, reliable_qos
 from icdc_ros.ros.sync import TimeSynchronizer
-from icdc_ros.utils import InputError
 
 NODE_NAME = "correspondence_generator"
 _R = TrainingRule()
@@ -186,21 +184,4 @@ class CorrespondenceGeneratorNode(Node):
 
 def main(args=None) -> None:
     """``ros2 run icdc_ros correspondence_generator --ros-args --params-file config/correspondence_generator.yaml``."""
-    rclpy.init(args=args)
-    node = CorrespondenceGeneratorNode()
-    try:
-        executor = make_executor(node.p["executor"])
-    except InputError as exc:
-        node.get_logger().error(f"{exc}; using 'single'")
-        executor = make_executor("single")
-    executor.add_node(node)
-    try:
-        executor.spin()
-    except KeyboardInterrupt:
-        pass
-    finally:
-        node.flush()
-        executor.shutdown()
-        node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
+    run_node(CorrespondenceGeneratorNode, args, on_exit=lambda node: node.flush())

@@ -7,16 +7,14 @@ from __future__ import annotations
 
 import time
 
-import rclpy
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image
 from geometry_msgs.msg import PoseStamped
 
 from icdc_ros.data import bagio
-from icdc_ros.nerf import manifest as mf
 from icdc_ros.nerf.render import load_renderer
 from icdc_ros.ros import convert
-from icdc_ros.ros.node_base import ERROR, OK, WARN, Diagnostics, Param, declare_parameters, make_executor
+from icdc_ros.ros.node_base import ERROR, OK, WARN, Diagnostics, Param, declare_parameters, run_node
 from icdc_ros.ros.qos import reliable_qos
 from icdc_ros.ros.sync import TimeSynchronizer
 from icdc_ros.utils import InputError
@@ -92,19 +90,7 @@ class DepthRendererNode(Node):
 
 def main(args=None) -> None:
     """``ros2 run icdc_ros depth_renderer --ros-args --params-file config/depth_renderer.yaml``."""
-    rclpy.init(args=args)
-    node = DepthRendererNode()
-    executor = make_executor("events")
-    executor.add_node(node)
-    try:
-        executor.spin()
-    except KeyboardInterrupt:
-        pass
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
+    run_node(DepthRendererNode, args, default_executor="events")
 
 
 if __name__ == "__main__":

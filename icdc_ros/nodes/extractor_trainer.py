@@ -16,13 +16,12 @@ import json
 from collections import deque
 from pathlib import Path
 
-import rclpy
 from rclpy.node import Node
 from std_msgs.msg import String
 
 from icdc_ros.features.dataset import CorrespondenceDataset
 from icdc_ros.features.train import EXTRACTORS, PRECISIONS, TrainConfig, Trainer
-from icdc_ros.ros.node_base import ERROR, OK, WARN, Diagnostics, Param, declare_parameters, make_executor
+from icdc_ros.ros.node_base import ERROR, OK, WARN, Diagnostics, Param, declare_parameters, run_node
 from icdc_ros.ros.qos import latched_qos, reliable_qos
 from icdc_ros.utils import InputError
 
@@ -154,22 +153,12 @@ class ExtractorTrainerNode(Node):
 
 def main(args=None) -> None:
     """``ros2 run icdc_ros extractor_trainer --ros-args --params-file config/extractor_trainer.yaml``."""
-    rclpy.init(args=args)
-    node = ExtractorTrainerNode()
-    executor = make_executor("single")
-    executor.add_node(node)
-    try:
-        executor.spin()
-    except KeyboardInterrupt:
-        pass
-    finally:
-        if node.trainer is not None and node.trainer.step:
-            node.checkpoint()
-        executor.shutdown()
-        node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
+    run_node(ExtractorTrainerNode, args, default_executor="single", on_exit=_final_checkpoint)
 
+
+def _final_checkpoint(node: "ExtractorTrainerNode") -> None:
+    if node.trainer is not None and node.trainer.step:
+        node.checkpoint()
 
 if __name__ == "__main__":
     main()

@@ -23,7 +23,6 @@ import time
 from collections import deque
 from pathlib import Path
 
-import rclpy
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image
@@ -33,7 +32,7 @@ from icdc_ros.localization.localize import Localizer, make_extractor, map_images
 from icdc_ros.localization.pose import PoseConfig, PoseResult
 from icdc_ros.localization.reference_map import load_map, network_id
 from icdc_ros.ros.convert import camera_from_ros, header_stamp_ns, image_from_ros, pose_cov_to_ros
-from icdc_ros.ros.node_base import ERROR, OK, WARN, Diagnostics, Param, declare_parameters, make_executor
+from icdc_ros.ros.node_base import ERROR, OK, WARN, Diagnostics, Param, declare_parameters, run_node
 from icdc_ros.ros.qos import latched_qos, reliable_qos
 from icdc_ros.ros.sync import TimeSynchronizer
 from icdc_ros.utils import InputError
@@ -213,20 +212,4 @@ class LocalizerNode(Node):
 
 def main(args=None) -> None:
     """``ros2 run icdc_ros localizer --ros-args --params-file config/localizer.yaml``."""
-    rclpy.init(args=args)
-    node = LocalizerNode()
-    try:
-        executor = make_executor(node.p["executor"])
-    except InputError as exc:
-        node.get_logger().error(f"{exc}; using 'single'")
-        executor = make_executor("single")
-    executor.add_node(node)
-    try:
-        executor.spin()
-    except KeyboardInterrupt:
-        pass
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
+    run_node(LocalizerNode, args)

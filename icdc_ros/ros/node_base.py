@@ -93,6 +93,33 @@ def make_executor(kind: str = "events") -> Executor:
     raise InputError(f"executor must be one of {EXECUTORS}, got {kind!r}")
 
 
+def run_node(make_node: Callable[[], Node], args=None, default_executor: str = "events",
+             spin: Callable[[Executor, Node], Any] | None = None,
+             on_exit: Callable[[Node], None] | None = None) -> None:
+    """The body of every node's ``main()`` (``ros2 run icdc_ros <node>``): rclpy.init, build the node,
+    spin it in the executor its ``executor`` parameter names (else ``default_executor``; a bad name
+    is logged and 'single' used), ``on_exit(node)`` and a clean shutdown, also on Ctrl-C."""
+    rclpy.init(args=args)
+    node = make_node()
+    try:
+        executor = make_executor(getattr(node, "p", {}).get("executor", default_executor))
+    except InputError as exc:
+        node.get_logger().error(f"{exc}; using 'single'")
+        executor = make_executor("single")
+    executor.add_node(node)
+    try:
+        (spin or (lambda ex, _node: ex.spin()))(executor, node)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        if on_exit is not None:
+            on_exit(node)
+        executor.shutdown()
+        node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+
+
 def spin_until(executor: Executor, condition: Callable[[], bool], timeout_s: float, step_s: float = 0.01) -> bool:
     """Spin ``executor`` until ``condition()`` holds or ``timeout_s`` passes; returns condition()."""
     deadline = time.monotonic() + timeout_s
