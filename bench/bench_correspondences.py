@@ -8,10 +8,18 @@ float64 reference also measures the precision lost by float32. Then the generato
 200×100 and 400×200.
 
     .venv/bin/python bench/bench_correspondences.py [--repeat 30] [--out bench/RESULTS_correspondences.md]
+
+With ``--nerf NERF_DIR`` (block NeRFs from ``icdc train-nerf``, rendered on the fly) or ``--nerf-depth DIR``
+(the same NeRFs' depth pre-rendered by ``icdc render-depth``, DESIGN §5 files) and/or ``--map MAP_DIR``
+(``icdc refine-map`` output, the sparse baseline), only the quality of those sources on the same P1 pairs is
+measured, beside true depth, and the section is appended to ``--out``:
+
+    .venv/bin/python bench/bench_correspondences.py --nerf-depth DIR --map MAP_DIR --out bench/RESULTS_correspondences.md
 """
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import tempfile
 import time
@@ -121,19 +129,55 @@ def bench_throughput(sizes=((200, 100), (400, 200)), frames: int = 40) -> list[s
     return rows
 
 
-def quality(png_dir: Path) -> list[str]:
-    """Quality on the synthetic sample (P1, 3 trajectories, the 6 m rule), α/β table, forward motion, pictures."""
+AB_TABLE = [(2.0, 0.15), (1.0, 0.15), (4.0, 0.15), (2.0, 0.05), (2.0, 0.5), (2.0, float("inf")), (float("inf"), 0.15)]
+
+
+def sample_pairs(place: Path = Path("bags/P1"), first: int | None = None) -> list:
+    """(frame_i, frame_j) of the committed sample place by the streaming 6 m rule; true poses and depth.
+    ``first``: keep only the pairs between the first ``first`` frames of each trajectory (a street segment)."""
     from icdc_ros.correspondence.generate import bag_frames
-    from icdc_ros.correspondence.plots import plot_pair
-    from icdc_ros.correspondence.quality import quality_table
-    from icdc_ros.correspondence.sources import DenseDepthSource
     from icdc_ros.geometry.training_stream import StreamFrame, TrainingStream
 
-    bags = sorted(Path("bags/P1").iterdir())
-    frames = [f for b in bags for f in bag_frames(b, "ground_truth/pose", "ground_truth/depth")]
+    frames = [f for b in sorted(place.iterdir()) for f in bag_frames(b, "ground_truth/pose", "ground_truth/depth")]
     ts = TrainingStream()
     pairs = [(a.payload, b.payload) for f in frames for a, b in ts.add(StreamFrame(f.name, f.traj, f.stamp_ns, f.T_w_c, f))]
     pairs += [(a.payload, b.payload) for a, b in ts.flush()]
+    if first is not None:
+        rank = {f.name: k for b in {f.traj for f in frames} for k, f in enumerate(x for x in frames if x.traj == b)}
+        pairs = [(a, b) for a, b in pairs if rank[a.name] < first and rank[b.name] < first]
+    return pairs
+
+
+def memo_depth(fn):
+    """A depth function (frame → (depth, camera) | None) evaluated once per frame (NeRF rendering is slow)."""
+    done: dict = {}
+    return lambda f: done[f.name] if f.name in done else done.setdefault(f.name, fn(f))
+
+
+def table_rows(rows: list[dict]) -> list[str]:
+    head = ["| source | α px | β m | within 1 px | within 2 px | density | × oracle density |",
+            "|---|---:|---:|---:|---:|---:|---:|"]
+    fmt = lambda x: "–" if x is None else f"{x:g}"  # noqa: E731
+    return head + [f"| {r['source']} | {fmt(r['alpha_px'])} | {fmt(r['beta_m'])} | {100 * r['within_1px']:.1f} % | "
+                   f"{100 * r['within_2px']:.1f} % | {100 * r['density']:.2f} % | {r['rel_density']:.3f} |" for r in rows]
+
+
+def plot_dense_pair(path: Path, fi, fj, Di, Dj, title: str) -> int:
+    """Picture of the dense correspondences of (fi, fj) from depths Di, Dj (at the images' cameras); kept count."""
+    from icdc_ros.correspondence.plots import plot_pair
+
+    r = dense_correspondences(Di, Dj, fi.camera.K, fj.camera.K, fi.T_w_c, fj.T_w_c)
+    plot_pair(path, fi.image, fj.image, r.matches, r.loop_err_px, r.aflow, title)
+    return len(r.matches)
+
+
+def quality(png_dir: Path) -> list[str]:
+    """Quality on the synthetic sample (P1, 3 trajectories, the 6 m rule), α/β table, forward motion, pictures."""
+    from icdc_ros.correspondence.plots import plot_pair
+    from icdc_ros.correspondence.quality import quality_table
+    from icdc_ros.correspondence.sources import DenseDepthSource
+
+    pairs = sample_pairs()
     rng = np.random.default_rng(0)
     noisy = {}
 
@@ -151,8 +195,7 @@ def quality(png_dir: Path) -> list[str]:
     rows = ["Pairs: the streaming 6 m rule on bags/P1 (3 trajectories × 50 frames, 200×100): "
             f"{len(pairs)} pairs ({intra} intra, {len(pairs) - intra} cross).", "",
             "| source | α px | β m | within 1 px | within 2 px | density | × oracle density |", "|---|---:|---:|---:|---:|---:|---:|"]
-    ab = [(2.0, 0.15), (1.0, 0.15), (4.0, 0.15), (2.0, 0.05), (2.0, 0.5), (2.0, float("inf")), (float("inf"), 0.15)]
-    for r in quality_table(pairs, srcs, ab):
+    for r in quality_table(pairs, srcs, AB_TABLE):
         rows.append(f"| {r['source']} | {r['alpha_px']:g} | {r['beta_m']:g} | {100 * r['within_1px']:.1f} % | "
                     f"{100 * r['within_2px']:.1f} % | {100 * r['density']:.1f} % | {r['rel_density']:.2f} |")
     rows += ["", "Sparse-map depth: no `MAP_DIR/joint` from `icdc refine-map` on the sample yet (the test builds a "
@@ -177,9 +220,7 @@ def quality(png_dir: Path) -> list[str]:
         rows.append(f"| {label} | {len(m)} | {100 * s['within_2px']:.1f} % | {centre} |")
     # pictures: one cross pair of the sample
     fi, fj = next((a, b) for a, b in pairs if a.traj != b.traj)
-    r = dense_correspondences(fi.depth, fj.depth, fi.camera.K, fj.camera.K, fi.T_w_c, fj.T_w_c)
-    plot_pair(png_dir / "correspondences_pair.png", fi.image, fj.image, r.matches, r.loop_err_px, r.aflow,
-              f"{fi.name} → {fj.name}")
+    plot_dense_pair(png_dir / "correspondences_pair.png", fi, fj, fi.depth, fj.depth, f"{fi.name} → {fj.name}")
     r = dense_correspondences(Di, Dj_bad, cam.K, cam.K, Ti, Tj, beta_m=float("inf"))
     img = lambda D: (255 * np.clip(np.nan_to_num(D, nan=80) / 40, 0, 1)).astype(np.uint8)  # noqa: E731
     plot_pair(png_dir / "correspondences_forward_loop_only.png", img(Di), img(Dj_bad), r.matches, r.loop_err_px,
@@ -188,12 +229,72 @@ def quality(png_dir: Path) -> list[str]:
     return rows
 
 
+def quality_learned(png_dir: Path, nerf: Path | None, nerf_depth: Path | None, map_dir: Path | None,
+                    alphas_betas, first: int | None = None) -> tuple[list[str], dict]:
+    """Quality of NeRF depth (α/β table) and sparse-map depth on the sample pairs, beside true depth (the oracle)."""
+    from icdc_ros.correspondence.quality import quality_table
+    from icdc_ros.correspondence.sources import DenseDepthSource, FileDepth, NerfDepth, SparseMapSource
+
+    pairs = sample_pairs(first=first)
+    intra = sum(a.traj == b.traj for a, b in pairs)
+    srcs: dict = {"true depth (oracle)": lambda a, b: DenseDepthSource("truth", None, a, b)}
+    nerf_fn = None
+    if nerf is not None or nerf_depth is not None:
+        nerf_fn = memo_depth(FileDepth(nerf_depth) if nerf_depth is not None else NerfDepth(nerf))
+        srcs["NeRF depth"] = lambda a, b: DenseDepthSource("nerf", nerf_fn, a, b)
+    t0 = time.perf_counter()
+    rows = quality_table(pairs, srcs, alphas_betas)
+    if map_dir is not None:
+        sparse = SparseMapSource(map_dir)
+        rows += [dict(r, alpha_px=None, beta_m=None) for r in quality_table(pairs, {"sparse-map depth": lambda a, b: sparse})]
+    by_type = []
+    for label, keep in (("intra", lambda a, b: a.traj == b.traj), ("cross", lambda a, b: a.traj != b.traj)):
+        sub = [p for p in pairs if keep(*p)]
+        for r in quality_table(sub, {k: v for k, v in srcs.items() if k != "true depth (oracle)"}):
+            by_type.append(dict(r, source=f"{r['source']}, {label} pairs only"))
+        if map_dir is not None:
+            by_type += [dict(r, source=f"sparse-map depth, {label} pairs only", alpha_px=None, beta_m=None)
+                        for r in quality_table(sub, {"s": lambda a, b: sparse})]
+    which = "all the pairs above" if first is None else f"the pairs above between the first {first} frames of each trajectory"
+    out = [f"Pairs: {which}: {len(pairs)} pairs ({intra} intra, {len(pairs) - intra} cross); oracle = true "
+           "depth at α = 2 px, β = 0.15 m; frames at their true poses for every source.", "",
+           *table_rows(rows), "", "Split by pair type (α = 2 px, β = 0.15 m):", "", *table_rows(by_type)]
+    info = dict(seconds=time.perf_counter() - t0, rows=rows)
+    if nerf_fn is not None:
+        fi, fj = next((a, b) for a, b in pairs if a.traj != b.traj and a.traj.endswith("sunny") is not b.traj.endswith("sunny"))
+        (Di, _), (Dj, _) = nerf_fn(fi), nerf_fn(fj)
+        n = plot_dense_pair(png_dir / "correspondences_nerf_pair.png", fi, fj, Di, Dj, f"NeRF depth: {fi.name} → {fj.name}")
+        out += ["", f"Picture: `bench/correspondences_nerf_pair.png` ({fi.name} → {fj.name}, {n} NeRF-depth correspondences)."]
+    return out, info
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=30)
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--nerf", type=Path, help="NERF_DIR of icdc train-nerf (rendered on the fly, once per frame)")
+    ap.add_argument("--nerf-depth", type=Path, help="the NeRFs' depth pre-rendered by icdc render-depth (DIR/<traj>/cam0/)")
+    ap.add_argument("--map", type=Path, help="MAP_DIR of icdc refine-map (sparse-map baseline: MAP_DIR/joint)")
+    ap.add_argument("--nerf-minutes", default="?", help="training minutes per block, for the report only")
+    ap.add_argument("--ab", action="store_true", help="also the α/β variants for NeRF depth")
+    ap.add_argument("--first", type=int, help="only pairs between the first N frames of each trajectory (NeRF rendering is slow on CPU)")
     args = ap.parse_args()
     cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")), "?")
+    if args.nerf or args.nerf_depth or args.map:
+        rows, info = quality_learned(Path(__file__).parent, args.nerf, args.nerf_depth, args.map,
+                                     AB_TABLE if args.ab else AB_TABLE[:1], args.first)
+        cmd = " ".join(["bench/bench_correspondences.py"] + __import__("sys").argv[1:])
+        text = "\n".join([
+            "", "## Quality with NeRF depth and sparse-map depth (synthetic oracle, P1)", "",
+            f"Command: `.venv/bin/python {cmd}`  ",
+            f"Machine: {cpu}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} at the end, torch "
+            f"{torch.__version__}{'; NeRF: ' + args.nerf_minutes + ' training minutes per block' if args.nerf or args.nerf_depth else ''}; measuring took "
+            f"{info['seconds']:.0f} s.", "", *rows, ""])
+        print(text)
+        if args.out:
+            with open(args.out, "a") as fh:
+                fh.write(text)
+        return
     core_rows, _ = bench_core(args.repeat)
     thr = bench_throughput()
     qual = quality(Path(__file__).parent)
