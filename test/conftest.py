@@ -35,3 +35,15 @@ def synth_test_dir(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("synth") / "test_preset"
     assert main(["synth", "--preset", "test", "--seed", "0", "--out", str(out)]) == 0
     return out
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """One intra-op torch thread for a module: on 2 cores shared with other jobs, two OpenMP threads ran
+    small networks up to 10× slower (bench/RESULTS_train.md)."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

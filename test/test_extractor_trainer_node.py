@@ -22,16 +22,8 @@ from icdc_ros.ros.node_base import load_parameter_file, make_executor, spin_unti
 from icdc_ros.ros.qos import latched_qos, reliable_qos  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-pytestmark = pytest.mark.timeout(180, method="thread")
+pytestmark = [pytest.mark.timeout(180, method="thread"), pytest.mark.usefixtures("one_torch_thread")]
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """One intra-op thread: on 2 cores shared with other jobs, 2 OpenMP threads ran tiny nets up to 10× slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def add_pairs(data: Path, start: int, n: int) -> list[dict]:

@@ -11,16 +11,8 @@ from icdc_ros.features.losses import (APLoss, CosimLoss, ICDCLoss, PeakyLoss, R2
                                       sample_at)
 from icdc_ros.features.r2d2 import R2D2Net
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = [pytest.mark.timeout(120), pytest.mark.usefixtures("one_torch_thread")]
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """One intra-op thread: on 2 cores shared with other jobs, 2 OpenMP threads ran tiny nets up to 10× slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def grid_matches(H, W, step=4, shift=(0.0, 0.0)):

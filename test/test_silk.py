@@ -10,16 +10,8 @@ from icdc_ros.features.registry import build_extractor
 from icdc_ros.features.silk import SiLKLoss, SiLKLossConfig, SiLKNet, arch_dict, load_silk
 from icdc_ros.utils import InputError
 
-pytestmark = pytest.mark.timeout(90)
+pytestmark = [pytest.mark.timeout(90), pytest.mark.usefixtures("one_torch_thread")]
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """One intra-op thread: on 2 cores shared with other jobs, 2 OpenMP threads ran tiny nets up to 10× slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def shifted_matches(H, W, dx, step=2):

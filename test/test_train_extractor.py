@@ -21,16 +21,8 @@ from icdc_ros.features.r2d2 import load_r2d2
 from icdc_ros.features.train import TrainConfig, Trainer, state_sha256, train
 from icdc_ros.utils import InputError
 
-pytestmark = pytest.mark.timeout(180)
+pytestmark = [pytest.mark.timeout(180), pytest.mark.usefixtures("one_torch_thread")]
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """One intra-op thread: on 2 cores shared with other jobs, 2 OpenMP threads ran tiny nets up to 10× slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 REPO = Path(__file__).resolve().parents[1]
 H, W = 96, 128
 K = np.array([[100.0, 0, (W - 1) / 2], [0, 100.0, (H - 1) / 2], [0, 0, 1]])

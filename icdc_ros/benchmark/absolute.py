@@ -29,14 +29,12 @@ import numpy as np
 from tqdm import tqdm
 
 from icdc_ros.benchmark.metrics import absolute_tables_markdown, aggregate_absolute
-from icdc_ros.benchmark.relative import _with_poses
-from icdc_ros.data.poses_io import read_poses_txt
+from icdc_ros.benchmark.relative import load_benchmark_trajectories
 from icdc_ros.features.registry import DEFAULT_EXTRACTOR, REGISTRY, build_extractor
 from icdc_ros.localization.localize import RETRIEVALS, Localizer, write_hloc_results
 from icdc_ros.localization.pose import PoseConfig
 from icdc_ros.localization.reference_map import build_reference_map, network_id
 from icdc_ros.localization.retrieval import GlobalRetrieval, retrieval_recall
-from icdc_ros.sfm.frames import load_trajectory
 from icdc_ros.sfm.refine import MapConfig
 from icdc_ros.sfm.report import pose_errors
 from icdc_ros.utils import InputError, atomic_path, atomic_write_text, check_output_path, logger
@@ -50,19 +48,7 @@ def main(bags: list[Path], poses: str, out: Path, extractor: str = DEFAULT_EXTRA
     if retrieval not in RETRIEVALS:
         raise InputError(f"--retrieval must be one of {RETRIEVALS}, not {retrieval!r}")
     cfg = cfg or PoseConfig()
-    pose_map = None
-    if poses != "truth":
-        p = Path(poses)
-        f = p / "poses.txt" if p.is_dir() else p
-        if not f.is_file():
-            raise InputError(f"--poses {poses}: no poses.txt (an empty or incomplete map directory?)")
-        pose_map = read_poses_txt(f)
-        if not pose_map:
-            raise InputError(f"--poses {f} holds no pose")
-    trajs, skipped = [], []
-    for b in tqdm(bags, desc="read bags", unit="bag", leave=False):
-        t = _with_poses(load_trajectory(b), pose_map)
-        (trajs.append(t) if t is not None else skipped.append({"bag": str(b), "reason": "no frame in --poses"}))
+    trajs, skipped = load_benchmark_trajectories(bags, poses)
     if len({t.traj for t in trajs}) != len(trajs):
         raise InputError("two bags hold the same trajectory: " + ", ".join(t.traj for t in trajs))
     if not trajs:

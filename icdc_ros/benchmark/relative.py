@@ -47,6 +47,26 @@ def _with_poses(t: Trajectory, poses: dict[str, np.ndarray] | None) -> Trajector
     return t
 
 
+def load_benchmark_trajectories(bags: list[Path], poses: str) -> tuple[list[Trajectory], list[dict]]:
+    """The bags' trajectories with their benchmark poses: ``poses`` is ``truth`` (ground_truth/pose) or a
+    map directory / poses.txt (frames without a pose there are dropped). Shared by the relative and the
+    absolute benchmark; returns (trajectories, skipped bags with reasons)."""
+    pose_map = None
+    if poses != "truth":
+        p = Path(poses)
+        f = p / "poses.txt" if p.is_dir() else p
+        if not f.is_file():
+            raise InputError(f"--poses {poses}: no poses.txt (an empty or incomplete map directory?)")
+        pose_map = read_poses_txt(f)
+        if not pose_map:
+            raise InputError(f"--poses {f} holds no pose")
+    trajs, skipped = [], []
+    for b in tqdm(bags, desc="read bags", unit="bag", leave=False):
+        t = _with_poses(load_trajectory(b), pose_map)
+        (trajs.append(t) if t is not None else skipped.append({"bag": str(b), "reason": "no frame in --poses"}))
+    return trajs, skipped
+
+
 def evaluate_pair(fa: dict, fb: dict, Ka: np.ndarray, Kb: np.ndarray, T_gt: np.ndarray, estimator: str,
                   threshold_px: float, seed: int, ratio: float | None, sizes=None) -> dict:
     """One image pair → dict(R, t, matches, inliers, rotation/translation/max error deg, reason)."""
@@ -79,19 +99,7 @@ def main(bags: list[Path], poses: str, out: Path, extractor: str = DEFAULT_EXTRA
     check_output_path(out, overwrite)
     if estimator not in ESTIMATORS:
         raise InputError(f"unknown --estimator {estimator!r}; known: {', '.join(ESTIMATORS)}")
-    pose_map = None
-    if poses != "truth":
-        p = Path(poses)
-        f = p / "poses.txt" if p.is_dir() else p
-        if not f.is_file():
-            raise InputError(f"--poses {poses}: no poses.txt (an empty or incomplete map directory?)")
-        pose_map = read_poses_txt(f)
-        if not pose_map:
-            raise InputError(f"--poses {f} holds no pose")
-    trajs, skipped = [], []
-    for b in tqdm(bags, desc="read bags", unit="bag", leave=False):
-        t = _with_poses(load_trajectory(b), pose_map)
-        (trajs.append(t) if t is not None else skipped.append({"bag": str(b), "reason": "no frame in --poses"}))
+    trajs, skipped = load_benchmark_trajectories(bags, poses)
     ex = build_extractor(extractor, weights, max_keypoints=max_keypoints)
     by_name = {n: (t, i) for t in trajs for i, n in enumerate(t.names)}
     cache: dict[str, dict] = {}
