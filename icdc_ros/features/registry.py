@@ -9,6 +9,7 @@ A new extractor registers with ``@register("name", needs_weights=...)`` on a fac
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Protocol, runtime_checkable
@@ -18,7 +19,9 @@ import numpy as np
 from icdc_ros.utils import InputError
 
 SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
-R2D2_DEFAULT_WEIGHTS = SHARED_DATA / "r2d2" / "r2d2_WASF_N16.pt"
+# The official weights (CC BY-NC-SA, never shipped): $ICDC_R2D2_WEIGHTS, else the shared data folder
+# beside a development checkout; `--weights` always wins.
+R2D2_DEFAULT_WEIGHTS = Path(os.environ.get("ICDC_R2D2_WEIGHTS", SHARED_DATA / "r2d2" / "r2d2_WASF_N16.pt"))
 
 
 @runtime_checkable
