@@ -32,6 +32,7 @@ import torch.nn.functional as F
 from icdc_ros.correspondence import dense_correspondences
 from icdc_ros.correspondence.quality import street_depth, street_poses
 from icdc_ros.geometry import PinholeCamera
+from icdc_ros.utils import cpu_model
 
 
 def reference_dense(depth_i, depth_j, K_i, K_j, T_w_i, T_w_j, alpha_px=2.0, beta_m=0.15, dtype=torch.float32):
@@ -279,7 +280,7 @@ def main() -> None:
     ap.add_argument("--ab", action="store_true", help="also the α/β variants for NeRF depth")
     ap.add_argument("--first", type=int, help="only pairs between the first N frames of each trajectory (NeRF rendering is slow on CPU)")
     args = ap.parse_args()
-    cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")), "?")
+    cpu = cpu_model()
     if args.nerf or args.nerf_depth or args.map:
         rows, info = quality_learned(Path(__file__).parent, args.nerf, args.nerf_depth, args.map,
                                      AB_TABLE if args.ab else AB_TABLE[:1], args.first)

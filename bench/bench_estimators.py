@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import platform
 import time
 from pathlib import Path
 
@@ -23,13 +22,7 @@ from icdc_ros.geometry.pairs import benchmark_pairs
 from icdc_ros.geometry.poses import relative_pose
 from icdc_ros.sfm.frames import load_trajectory
 from icdc_ros.sfm.two_view import ESTIMATORS
-
-
-def cpu() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor()
+from icdc_ros.utils import cpu_model
 
 
 def main() -> None:
@@ -48,7 +41,7 @@ def main() -> None:
     feats = {n: ex.extract(by[n][0].images[by[n][1]]) for n in {x for p in pairs for x in p}}
     t_ex = time.perf_counter() - t0
     w, h = trajs[0].camera.width, trajs[0].camera.height
-    print(f"machine: {cpu()}, {len(__import__('os').sched_getaffinity(0))} cores; {len(pairs)} pairs at {w}x{h}, "
+    print(f"machine: {cpu_model()}, {len(__import__('os').sched_getaffinity(0))} cores; {len(pairs)} pairs at {w}x{h}, "
           f"SIFT 2048 + MNN ratio {a.ratio}; extraction {t_ex / len(feats) * 1000:.0f} ms/image\n")
     print("| estimator | seed | median ° | p90 ° | AUC@5/10/20 % | failed | ms/pair (match+estimate) |")
     print("|---|---|---|---|---|---|---|")

@@ -24,7 +24,7 @@ import numpy as np
 
 from icdc_ros.data.importer import import_recording
 from icdc_ros.geometry.poses import make_pose, pose_to_tq
-from icdc_ros.utils import logger
+from icdc_ros.utils import cpu_model, logger
 
 W, H = 800, 400
 
@@ -93,7 +93,7 @@ def main() -> int:
         shutil.rmtree(root, ignore_errors=True)
     n = args.frames
     f_floor, f_imp = statistics.median(floor), statistics.median(imp)
-    cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), platform.processor())
+    cpu = cpu_model()
     rows = [
         ("read + PNG-decode (cv2, 1 thread), the I/O floor", f_floor, n / f_floor),
         ("`import_recording` (2 decode threads, serialise, zstd MCAP write)", f_imp, n / f_imp),

@@ -32,7 +32,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shutil
 import sys
 import time
@@ -55,17 +54,11 @@ from icdc_ros.localization.retrieval import GlobalRetrieval
 from icdc_ros.sfm.frames import load_trajectory
 from icdc_ros.sfm.refine import MapConfig
 from icdc_ros.sfm.report import pose_errors
-from icdc_ros.utils import logger
+from icdc_ros.utils import cpu_model, logger
 
 HERE = Path(__file__).resolve().parent
 STAGES = ("retrieval", "extraction", "matching", "pnp", "total")
 
-
-def cpu_model() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor() or "unknown"
 
 
 def loadavg() -> str:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import shutil
 import time
 from pathlib import Path
@@ -21,18 +20,12 @@ from icdc_ros.nerf.config import NerfConfig
 from icdc_ros.nerf.evaluate import evaluate
 from icdc_ros.nerf.testmap import write_truth_map
 from icdc_ros.nerf.train import train
-from icdc_ros.utils import setup_logging
+from icdc_ros.utils import cpu_model, setup_logging
 
 REPO = Path(__file__).resolve().parents[1]
 EVAL_FRAMES = 2  # held-out frames of block_000 rendered at 200×100 (rendering is slow on the shared CPU)
 BAG = REPO / "bags" / "P1" / "P1_sunny"
 
-
-def cpu_model() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor()
 
 
 def one(work: Path, name: str, cfg: NerfConfig, minutes: float) -> dict:

@@ -25,6 +25,7 @@ import types
 from pathlib import Path
 
 import numpy as np
+from icdc_ros.utils import cpu_model
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"
@@ -158,7 +159,7 @@ def main() -> int:
         return 0
     if not (args.official / "extract.py").is_file():
         sys.exit(f"no naver/r2d2 checkout at {args.official} (see this file's docstring)")
-    cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")), "?")
+    cpu = cpu_model()
     load_before = os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:  # interleaved, so that other load hits both alike
         runs = [(run_child("official", args, Path(tmp) / "official.npz"), run_child("ours", args, Path(tmp) / "ours.npz"))

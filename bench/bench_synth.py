@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from icdc_ros.data.synth import DOMAINS, PRESETS, Renderer, build_place, camera_of, generate, plan_trajectory
+from icdc_ros.utils import cpu_model
 
 HERE = Path(__file__).resolve().parent
 
@@ -138,7 +139,7 @@ if __name__ == "__main__":
         sys.exit(0)
     load0 = os.getloadavg()[0]
     table = bench(a.frames)
-    cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), "?")
+    cpu = cpu_model()
     md = (f"# Synthetic scene generator — benchmark\n\nCommand: `.venv/bin/python bench/bench_synth.py --frames {a.frames}`\n"
           f"Machine: {cpu}, {os.cpu_count()} cores, torch {torch.__version__} CPU ({torch.get_num_threads()} threads), "
           f"Python {platform.python_version()}; load average at start {load0:.1f} (other jobs share the cores).\n\n"

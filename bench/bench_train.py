@@ -15,7 +15,6 @@ temporary DESIGN §5 dataset (nothing copied into the repo); random textures whe
 from __future__ import annotations
 
 import argparse
-import platform
 import shutil
 import sys
 import tempfile
@@ -30,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from icdc_ros.correspondence.dataset import write_frame, write_pair  # noqa: E402
 from icdc_ros.features.dataset import CorrespondenceDataset, identity_matches  # noqa: E402
 from icdc_ros.features.train import DEVICE_DEFAULTS, TrainConfig, Trainer, native_bf16  # noqa: E402
+from icdc_ros.utils import cpu_model
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -82,8 +82,7 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     extractors = args.extractors.split(",")
     parts = args.parts.split(",")
-    cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
-                if ln.startswith("model name")), platform.processor())
+    cpu = cpu_model()
     lines = ["# Extractor training on this CPU (issue 8)", "",
              f"Command: `.venv/bin/python bench/bench_train.py {' '.join(sys.argv[1:])}`",
              f"Machine: {cpu}, {torch.get_num_threads()} threads, torch {torch.__version__}, native bf16: "

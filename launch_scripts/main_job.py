@@ -27,7 +27,7 @@ sys.path.insert(0, str(REPO))
 
 from icdc_ros.data.player import find_bags
 from icdc_ros.data.summary import plot_overview, summaries_to_json, summarize_bag  # noqa: E402
-from icdc_ros.utils import atomic_write_text, logger, setup_logging  # noqa: E402
+from icdc_ros.utils import atomic_write_text, cpu_model, logger, setup_logging  # noqa: E402
 
 
 def replay(bags: list[Path]) -> dict:
@@ -92,12 +92,7 @@ def write_report(run_dir: Path, report: dict) -> None:
 
 
 def machine() -> str:
-    cpu = "unknown CPU"
-    try:
-        cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
-    except Exception:
-        pass
-    return f"{cpu}, {os.cpu_count()} cores"
+    return f"{cpu_model()}, {os.cpu_count()} cores"
 
 
 def main(argv: list[str] | None = None) -> int:
