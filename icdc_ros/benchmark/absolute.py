@@ -29,8 +29,8 @@ import numpy as np
 from tqdm import tqdm
 
 from icdc_ros.benchmark.metrics import absolute_tables_markdown, aggregate_absolute
-from icdc_ros.benchmark.relative import load_benchmark_trajectories
-from icdc_ros.features.registry import DEFAULT_EXTRACTOR, REGISTRY, build_extractor
+from icdc_ros.benchmark.relative import add_input_arguments, load_benchmark_trajectories
+from icdc_ros.features.registry import DEFAULT_EXTRACTOR, build_extractor
 from icdc_ros.localization.localize import RETRIEVALS, Localizer, write_hloc_results
 from icdc_ros.localization.pose import PoseConfig
 from icdc_ros.localization.reference_map import build_reference_map, network_id
@@ -130,10 +130,7 @@ def main(bags: list[Path], poses: str, out: Path, extractor: str = DEFAULT_EXTRA
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--bags", nargs="+", type=Path, required=True, help="trajectory bags (one place)")
-    p.add_argument("--poses", required=True, help="MAP_DIR/joint (its poses.txt) or 'truth' (ground_truth/pose)")
-    p.add_argument("--extractor", default=DEFAULT_EXTRACTOR, choices=sorted(REGISTRY))
-    p.add_argument("--weights", default=None)
+    add_input_arguments(p)
     p.add_argument("--retrieval", default="truth", choices=RETRIEVALS,
                    help="truth: k nearest map images by the query's pose; global: the global descriptor")
     p.add_argument("--global-descriptor", default="thumbnail", help="thumbnail (default) | torchscript:PATH (NetVLAD)")

@@ -146,11 +146,16 @@ def main(bags: list[Path], poses: str, out: Path, extractor: str = DEFAULT_EXTRA
     return results
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
+def add_input_arguments(p: argparse.ArgumentParser) -> None:
+    """The arguments every trajectory benchmark takes (relative and absolute)."""
     p.add_argument("--bags", nargs="+", type=Path, required=True, help="trajectory bags (one place)")
     p.add_argument("--poses", required=True, help="MAP_DIR/joint (its poses.txt) or 'truth' (ground_truth/pose)")
     p.add_argument("--extractor", default=DEFAULT_EXTRACTOR, choices=sorted(REGISTRY))
     p.add_argument("--weights", default=None)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_input_arguments(p)
     p.add_argument("--max-keypoints", type=int, default=2048)
     p.add_argument("--estimator", default="poselib", choices=ESTIMATORS, help="robust essential-matrix estimator")
     p.add_argument("--threshold-px", type=float, default=1.0, help="epipolar inlier threshold (px)")
