@@ -9,7 +9,7 @@ export TORCHINDUCTOR_CACHE_DIR ?= $(CURDIR)/.cache/inductor
 export TORCH_HOME ?= $(CURDIR)/.cache/torch
 export PYTHONUNBUFFERED := 1
 
-.PHONY: demo test venv sample bench clean
+.PHONY: demo test venv sample sample-nerf bench clean
 
 venv: $(STAMP)
 
@@ -21,15 +21,23 @@ $(STAMP): requirements.txt setup.py setup.cfg
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) launch_scripts/main_job.py --bags bags --runs runs
+	$(PY) launch_scripts/main_job.py --bags bags --runs runs $(ARGS)
 
 test: $(STAMP)
 	$(PY) -m pytest -q --timeout=600 test
 
-# Regenerate the committed sample bags in bags/ (see README).
+# Regenerate the committed sample in bags/ (see README): the bags, then the NeRF blocks of the
+# training places P1, P2 (`sample-nerf`, ~30 min on 2 CPU cores; blocks a loaded CPU starved are retried).
 sample: $(STAMP)
 	rm -rf .cache/sample && $(VENV)/bin/icdc synth --preset sample --seed 0 --out .cache/sample
 	rm -rf bags && mkdir -p bags && cp -r .cache/sample/bags/* bags/
+	$(MAKE) sample-nerf
+
+sample-nerf: $(STAMP)
+	for p in P1 P2; do $(VENV)/bin/icdc refine-map --bags bags/$$p/* --out .cache/sample_maps/$$p --overwrite \
+	  || exit 1; done
+	for p in P1 P2; do ICDC_TORCH_THREADS=1 $(VENV)/bin/icdc train-nerf --bags bags/$$p/* --map .cache/sample_maps/$$p \
+	  --out bags/nerf/$$p --minutes 2.5 --holdout-every 10 --overwrite --retry-abandoned & done; wait
 
 # Benchmarks (figures in the README). The R2D2 one compares against a checkout of naver/r2d2
 # outside this tree: make bench R2D2_OFFICIAL=/tmp/r2d2_official

@@ -11,6 +11,7 @@ extractor_trainer:
     min_pairs: 4
     max_steps: 0
     checkpoint_every_steps: 50
+    pause_after_checkpoint: false
     train_period_s: 0.0
     poll_period_s: 2.0
     diagnostics_period_s: 5.0

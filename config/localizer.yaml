@@ -22,4 +22,5 @@ localizer:
     follow_checkpoints: true
     swap_period_s: 0.05
     qos_depth: 30
+    every: 1                            # localize every N-th frame per network
     executor: "events"

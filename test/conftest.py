@@ -37,6 +37,16 @@ def synth_test_dir(tmp_path_factory) -> Path:
     return out
 
 
+@pytest.fixture(scope="session")
+def synth_split_dir(tmp_path_factory) -> Path:
+    """`icdc synth --preset test_split --seed 0`: two tiny places (train on P1, test on P2)."""
+    from icdc_ros.cli import main
+
+    out = tmp_path_factory.mktemp("synth") / "test_split"
+    assert main(["synth", "--preset", "test_split", "--seed", "0", "--out", str(out)]) == 0
+    return out
+
+
 @pytest.fixture(scope="module")
 def one_torch_thread():
     """One intra-op torch thread for a module: on 2 cores shared with other jobs, two OpenMP threads ran

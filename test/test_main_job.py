@@ -1,36 +1,67 @@
-"""The main job (`make demo`) on a tiny synthetic bag set: report files, numbers that match the bags."""
+"""The main job (`make demo`) on two tiny synthetic places: the paper's pipeline end to end, the report's
+numbers traceable to the benchmark files, the experiment's cached table labelled as such."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
 import pytest
 
-from icdc_ros.data import bagio
+TINY = json.dumps({"train_steps": 2, "checkpoint_every_steps": 1, "render_scale": 0.5, "max_keypoints": 256,
+                   "r2d2_options": {"min_size": 32}, "timeout_s": 240, "query_every": 3})
+
+
+def _job(repo_root, bags, runs, name, *extra, env=None, timeout=420):
+    return subprocess.run([sys.executable, str(repo_root / "launch_scripts" / "main_job.py"), "--bags", str(bags),
+                           "--runs", str(runs), "--name", name, "--nerf-minutes", "0.05", "--online-config", TINY,
+                           "--nerf-config", json.dumps({"keypoint_error_threshold_m": 100.0, "max_tries": 1}),
+                           "--r2d2-options", '{"min_size": 32}', "--max-keypoints", "256", *extra],
+                          capture_output=True, text=True, timeout=timeout, env={**os.environ, **(env or {})})
+
+
+@pytest.mark.timeout(480)
+def test_main_job_runs_the_pipeline(synth_split_dir, shared_data, tmp_path, repo_root):
+    runs = tmp_path / "runs"
+    exp = tmp_path / "experiment_report.json"
+    exp.write_text(json.dumps({"started_utc": "2026-01-01T00:00:00+00:00", "machine": "test machine",
+                               "config": {"seeds": 3, "r2d2_steps": 40, "silk_steps": 40}, "test_place": "P2",
+                               "places": {"P1": ["bags/P1/a"]},
+                               "methods": {"silk_icdc": {"unavailable": "cached marker"}}}))
+    proc = _job(repo_root, synth_split_dir / "bags", runs, "t", "--r2d2-weights",
+                str(shared_data / "r2d2" / "r2d2_WASF_N16.pt"), "--experiment-report", str(exp))
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-5000:]
+    run = runs / "t"
+    assert (runs / "latest").resolve() == run.resolve()
+    rep = json.loads((run / "report.json").read_text())
+    assert rep["train_places"] == ["P1"] and rep["test_place"] == "P2"
+    on = rep["online"]["summary"]
+    assert on["checkpoint"] and os.path.isfile(on["checkpoint"])
+    for m in ("r2d2_default", "r2d2_icdc"):
+        r = rep["methods"][m]
+        res = json.loads((run / "bench" / m / "seed0" / "relative" / "results.json").read_text())
+        for kind in ("intra", "cross"):
+            assert r["relative"][kind]["auc20"] == pytest.approx(100 * res["table2"][kind]["auc"]["20"])
+            assert r["relative"][kind]["median_deg"] == pytest.approx(res["table2"][kind]["median_deg"])
+            assert set(r["absolute"][kind]) == {"0.25m_2deg", "0.5m_5deg", "5m_10deg"}
+    assert rep["methods"]["r2d2_icdc"]["weights"] == on["checkpoint"]
+    md = (run / "report.md").read_text()
+    assert "cached `icdc experiment` results (not this run)" in md and "2026-01-01" in md and "cached marker" in md
+    assert (run / "cdf.png").stat().st_size > 10_000 and (run / "overview.png").is_file()
+    # a second run with the same name is refused (never overwrites a report)
+    again = _job(repo_root, synth_split_dir / "bags", runs, "t", timeout=120)
+    assert again.returncode == 2 and "exists" in again.stderr
 
 
 @pytest.mark.timeout(300)
-def test_main_job_writes_report_and_links_latest(synth_test_dir, tmp_path, repo_root):
-    bags = synth_test_dir / "bags"
+def test_main_job_without_weights_says_why(synth_split_dir, tmp_path, repo_root):
     runs = tmp_path / "runs"
-    proc = subprocess.run([sys.executable, str(repo_root / "launch_scripts" / "main_job.py"), "--bags", str(bags),
-                           "--runs", str(runs), "--name", "t"], capture_output=True, text=True, timeout=280)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert (runs / "latest").resolve() == (runs / "t").resolve()
-    report = json.loads((runs / "t" / "report.json").read_text())
-    md = (runs / "t" / "report.md").read_text()
-    assert (runs / "t" / "overview.png").stat().st_size > 10_000
-    trajs = sorted(b["trajectory"] for b in report["bags"])
-    assert trajs == ["P1_snow", "P1_sunny"]
-    for b in report["bags"]:
-        n_images = sum(1 for _ in bagio.iter_bag(b["bag"], topics=[bagio.topic(b["trajectory"], "camera/image_raw")]))
-        assert b["frames"] == n_images == 8
-        assert 0 < b["pose_error_median_m"] < 1.0  # camera/pose (GNSS + VIO) is close to, not equal to, the truth
-        assert b["trajectory"] in md
-    r = report["replay"]
-    assert r["missing"] == 0 and r["out_of_order"] == 0 and r["received"] == r["expected"] > 0
-    # a second run with the same name is refused (never overwrites a report)
-    again = subprocess.run([sys.executable, str(repo_root / "launch_scripts" / "main_job.py"), "--bags", str(bags),
-                            "--runs", str(runs), "--name", "t"], capture_output=True, text=True, timeout=120)
-    assert again.returncode == 2 and "exists" in again.stderr
+    proc = _job(repo_root, synth_split_dir / "bags", runs, "nw", "--experiment-report", str(tmp_path / "none.json"),
+                env={"ICDC_R2D2_WEIGHTS": str(tmp_path / "absent.pt")})
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-5000:]
+    rep = json.loads((runs / "nw" / "report.json").read_text())
+    for m in ("r2d2_default", "r2d2_icdc"):
+        assert "absent.pt" in rep["methods"][m]["unavailable"]
+    assert "no cached experiment results" in rep["experiment_missing"]
+    assert sorted(b["trajectory"] for b in rep["bags"]) == ["P1_snow", "P1_sunny", "P2_night", "P2_overcast"]

@@ -213,9 +213,14 @@ def test_too_few_frames_and_nan_loss_abandon(trained, tmp_path, monkeypatch):
     root, _ = trained
     mans = T.train([BAG], root / "map", tmp_path / "a", NerfConfig(min_frames=1000), 0.05, shard=(0, 2))
     assert mans[0]["status"] == "abandoned" and "too few training frames" in mans[0]["reason"]
-    monkeypatch.setattr(T, "depth_losses", lambda *a: (torch.tensor(float("nan")), torch.tensor(0.0)))
-    mans = T.train([BAG], root / "map", tmp_path / "b", TINY, 0.02, shard=(0, 2))
+    with monkeypatch.context() as m:
+        m.setattr(T, "depth_losses", lambda *a: (torch.tensor(float("nan")), torch.tensor(0.0)))
+        mans = T.train([BAG], root / "map", tmp_path / "b", TINY, 0.02, shard=(0, 2))
     assert mans[0]["status"] == "abandoned" and "loss became nan" in mans[0]["reason"]
+    # the same inputs keep an abandoned block unless --retry-abandoned, which trains it again
+    assert T.train([BAG], root / "map", tmp_path / "b", TINY, 0.02, shard=(0, 2))[0]["status"] == "abandoned"
+    mans = T.train([BAG], root / "map", tmp_path / "b", TINY, 0.02, shard=(0, 2), retry_abandoned=True)
+    assert "loss became nan" not in mans[0].get("reason", "")
 
 
 def test_export_transforms(trained, tmp_path):

@@ -30,7 +30,7 @@ from tqdm import tqdm
 
 from icdc_ros.benchmark.metrics import absolute_tables_markdown, aggregate_absolute
 from icdc_ros.benchmark.relative import add_input_arguments, load_benchmark_trajectories
-from icdc_ros.features.registry import DEFAULT_EXTRACTOR, build_extractor
+from icdc_ros.features.registry import DEFAULT_EXTRACTOR, Extractor, make_extractor
 from icdc_ros.localization.localize import RETRIEVALS, Localizer, write_hloc_results
 from icdc_ros.localization.pose import PoseConfig
 from icdc_ros.localization.reference_map import build_reference_map, network_id
@@ -42,7 +42,9 @@ from icdc_ros.utils import InputError, atomic_path, atomic_write_text, check_out
 
 def main(bags: list[Path], poses: str, out: Path, extractor: str = DEFAULT_EXTRACTOR, weights: str | None = None,
          retrieval: str = "truth", global_descriptor: str = "thumbnail", k: int = 10, max_keypoints: int = 2048,
-         map_every: int = 2, query_every: int = 1, cfg: PoseConfig | None = None, overwrite: bool = False) -> dict:
+         map_every: int = 2, query_every: int = 1, cfg: PoseConfig | None = None, overwrite: bool = False,
+         extractor_options: dict | str | None = None,
+         ex: Extractor | None = None) -> dict:
     out = Path(out)
     check_output_path(out, overwrite)
     if retrieval not in RETRIEVALS:
@@ -53,7 +55,7 @@ def main(bags: list[Path], poses: str, out: Path, extractor: str = DEFAULT_EXTRA
         raise InputError("two bags hold the same trajectory: " + ", ".join(t.traj for t in trajs))
     if not trajs:
         raise InputError("no trajectory with benchmark poses")
-    ex = build_extractor(extractor, weights, max_keypoints=max_keypoints)
+    ex = ex or make_extractor(extractor, weights, max_keypoints, extractor_options)
     nid = network_id(extractor, weights)
     map_cfg = MapConfig(extractor=extractor, weights=weights, max_keypoints=max_keypoints)
     in_map = {t.traj: np.arange(0, len(t), max(1, map_every)) for t in trajs}
@@ -148,5 +150,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     main(args.bags, args.poses, args.out, args.extractor, args.weights, args.retrieval, args.global_descriptor,
          args.k, args.max_keypoints, args.map_every, args.query_every,
-         PoseConfig(min_inliers=args.min_inliers, max_error_px=args.max_error_px, seed=args.seed), args.overwrite)
+         PoseConfig(min_inliers=args.min_inliers, max_error_px=args.max_error_px, seed=args.seed), args.overwrite,
+         args.extractor_options)
     return 0

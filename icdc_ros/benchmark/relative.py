@@ -24,7 +24,7 @@ from icdc_ros.benchmark.metrics import FAILED_DEG, aggregate_relative, tables_ma
 from icdc_ros.benchmark.plots import plot_error_cdf
 from icdc_ros.data.poses_io import read_poses_txt
 from icdc_ros.features.matching import match_numpy
-from icdc_ros.features.registry import DEFAULT_EXTRACTOR, REGISTRY, build_extractor
+from icdc_ros.features.registry import DEFAULT_EXTRACTOR, Extractor, REGISTRY, make_extractor
 from icdc_ros.geometry.pairs import benchmark_pairs
 from icdc_ros.geometry.poses import relative_pose, rotation_error_deg, translation_direction_error_deg
 from icdc_ros.sfm.frames import Trajectory, load_trajectory
@@ -94,13 +94,14 @@ def evaluate_pair(fa: dict, fb: dict, Ka: np.ndarray, Kb: np.ndarray, T_gt: np.n
 def main(bags: list[Path], poses: str, out: Path, extractor: str = DEFAULT_EXTRACTOR, weights: str | None = None,
          max_keypoints: int = 2048, estimator: str = "poselib", threshold_px: float = 1.0, ratio: float | None = None,
          seed: int = 0, ref_spacing_m: float = 10.0, query_spacing_m: float = 2.0, max_distance_m: float = 8.0,
-         max_angle_deg: float = 45.0, overwrite: bool = False) -> dict:
+         max_angle_deg: float = 45.0, overwrite: bool = False, extractor_options: dict | str | None = None,
+         ex: Extractor | None = None) -> dict:
     out = Path(out)
     check_output_path(out, overwrite)
     if estimator not in ESTIMATORS:
         raise InputError(f"unknown --estimator {estimator!r}; known: {', '.join(ESTIMATORS)}")
     trajs, skipped = load_benchmark_trajectories(bags, poses)
-    ex = build_extractor(extractor, weights, max_keypoints=max_keypoints)
+    ex = ex or make_extractor(extractor, weights, max_keypoints, extractor_options)
     by_name = {n: (t, i) for t in trajs for i, n in enumerate(t.names)}
     cache: dict[str, dict] = {}
 
@@ -131,7 +132,8 @@ def main(bags: list[Path], poses: str, out: Path, extractor: str = DEFAULT_EXTRA
     agg = aggregate_relative(errors)
     method = f"{extractor}+MNN+{estimator}"
     results = {"method": method, "config": {"bags": [str(b) for b in bags], "poses": str(poses), "extractor": extractor,
-                                            "weights": weights, "max_keypoints": max_keypoints, "estimator": estimator,
+                                            "weights": weights, "extractor_options": extractor_options,
+                                            "max_keypoints": max_keypoints, "estimator": estimator,
                                             "threshold_px": threshold_px, "ratio": ratio, "seed": seed,
                                             "ref_spacing_m": ref_spacing_m, "query_spacing_m": query_spacing_m,
                                             "max_distance_m": max_distance_m, "max_angle_deg": max_angle_deg},
@@ -152,6 +154,8 @@ def add_input_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--poses", required=True, help="MAP_DIR/joint (its poses.txt) or 'truth' (ground_truth/pose)")
     p.add_argument("--extractor", default=DEFAULT_EXTRACTOR, choices=sorted(REGISTRY))
     p.add_argument("--weights", default=None)
+    p.add_argument("--extractor-options", default="",
+                   help='JSON extractor options, e.g. \'{"min_size": 96}\' for the R2D2 pyramid on small images')
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -167,5 +171,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     main(args.bags, args.poses, args.out, args.extractor, args.weights, args.max_keypoints, args.estimator,
-         args.threshold_px, args.ratio, args.seed, overwrite=args.overwrite)
+         args.threshold_px, args.ratio, args.seed, overwrite=args.overwrite,
+         extractor_options=args.extractor_options)
     return 0

@@ -154,23 +154,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--overwrite", action="store_true", help="replace an existing DATA_DIR")
 
 
-def run(args: argparse.Namespace) -> int:
+def generate_dataset(bags: list[Path], source_spec: str, out: Path, alpha_px: float = ALPHA_PX, beta_m: float = BETA_M,
+                     pose_topic: str | None = None, rule: TrainingRule | None = None, overwrite: bool = False) -> dict:
+    """The library twin of ``icdc correspondences``: frames of ``bags`` (in order) through the streaming pair
+    rule and ``source_spec`` into the dataset ``out`` (written atomically); returns its report."""
     from tqdm import tqdm
 
-    from icdc_ros.data.player import find_bags
-
-    bags, errors = find_bags(args.bags)
-    if errors or not bags:
-        raise InputError("; ".join(errors) or f"no bags in {args.bags}")
-    check_output_path(args.out, args.overwrite)
-    source = make_source(args.source, args.alpha_px, args.beta_m)
-    truth = args.source == "truth"
-    pose_topic = args.pose_topic or ("ground_truth/pose" if truth else "camera/pose")
-    rule = TrainingRule(ref_spacing_m=args.ref_spacing_m, max_distance_m=args.max_distance_m)
-    with atomic_path(args.out) as tmp:
+    out = Path(out)
+    check_output_path(out, overwrite)
+    source = make_source(source_spec, alpha_px, beta_m)
+    truth = source_spec == "truth"
+    pose_topic = pose_topic or ("ground_truth/pose" if truth else "camera/pose")
+    with atomic_path(out) as tmp:
         tmp.mkdir(parents=True)
-        gen = CorrespondenceGenerator(tmp, source, rule)
-        with tqdm(desc="correspondences", unit="frame") as bar:
+        gen = CorrespondenceGenerator(tmp, source, rule or TrainingRule())
+        with tqdm(desc=f"correspondences ({source.name})", unit="frame") as bar:
             for bag in bags:
                 for frame in bag_frames(bag, pose_topic, "ground_truth/depth" if truth else None):
                     gen.add(frame)
@@ -180,7 +178,19 @@ def run(args: argparse.Namespace) -> int:
         report = gen.report()
         report["bags"] = [str(b) for b in bags]
         atomic_write_text(tmp / "report.json", json.dumps(report, indent=1))
-    logger.info("%s: %d pairs (%d intra, %d cross), drops %s", args.out, report["pairs"], report["intra"],
+    logger.info("%s: %d pairs (%d intra, %d cross), drops %s", out, report["pairs"], report["intra"],
                 report["cross"], report["drops"] or "none")
+    return report
+
+
+def run(args: argparse.Namespace) -> int:
+    from icdc_ros.data.player import find_bags
+
+    bags, errors = find_bags(args.bags)
+    if errors or not bags:
+        raise InputError("; ".join(errors) or f"no bags in {args.bags}")
+    rule = TrainingRule(ref_spacing_m=args.ref_spacing_m, max_distance_m=args.max_distance_m)
+    report = generate_dataset(bags, args.source, args.out, args.alpha_px, args.beta_m, args.pose_topic, rule,
+                              args.overwrite)
     print(json.dumps({k: report[k] for k in ("source", "pairs", "intra", "cross", "drops")}))
     return 0

@@ -9,6 +9,7 @@ A new extractor registers with ``@register("name", needs_weights=...)`` on a fac
 """
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -62,10 +63,70 @@ def build_extractor(name: str, weights: str | Path | None = None, max_keypoints:
     return entry.factory(weights=weights, max_keypoints=max_keypoints, device=device, **options)
 
 
+class CachedExtractor:
+    """An extractor whose ``extract``/``describe`` results are memoised by image content (and keypoints):
+    the experiment's relative and absolute benchmarks see the same test images with the same network."""
+
+    def __init__(self, inner: Extractor):
+        self.inner = inner
+        self.name, self.descriptor_dim = inner.name, inner.descriptor_dim
+        self._extract: dict[str, dict[str, np.ndarray]] = {}
+        self._describe: dict[str, np.ndarray] = {}
+
+    @staticmethod
+    def _key(*arrays) -> str:
+        import hashlib
+
+        h = hashlib.sha1()
+        for a in arrays:
+            if a is not None:
+                a = np.ascontiguousarray(a)
+                h.update(str((a.shape, a.dtype.str)).encode())
+                h.update(a.tobytes())
+        return h.hexdigest()
+
+    def extract(self, image: np.ndarray) -> dict[str, np.ndarray]:
+        k = self._key(image)
+        if k not in self._extract:
+            self._extract[k] = self.inner.extract(image)
+        return dict(self._extract[k])
+
+    def describe(self, image: np.ndarray, keypoints: np.ndarray, scales: np.ndarray | None = None) -> np.ndarray:
+        k = self._key(image, keypoints, scales)
+        if k not in self._describe:
+            self._describe[k] = self.inner.describe(image, keypoints, scales)
+        return self._describe[k]
+
+    def __getattr__(self, attr):  # everything else (device, conf, ...) from the wrapped extractor
+        return getattr(self.inner, attr)
+
+
+def make_extractor(name: str, weights: str | Path | None = None, max_keypoints: int = 2048,
+                   options: dict | str | None = None) -> Extractor:
+    """``build_extractor`` with JSON-able options (a dict or its JSON text, as the CLIs' and nodes'
+    ``--extractor-options``); for R2D2 the keys of ``MultiscaleConfig`` (e.g. ``{"min_size": 96}``
+    for the pyramid on small images)."""
+    opts = json.loads(options) if isinstance(options, str) and options.strip() else dict(options or {})
+    if not isinstance(opts, dict):
+        raise InputError(f"extractor options must be a JSON object, got {options!r}")
+    return build_extractor(name, weights, max_keypoints=max_keypoints, **opts)
+
+
 def _r2d2(weights, max_keypoints, device, **options):
-    from icdc_ros.features.r2d2 import R2D2Extractor
+    from dataclasses import fields
+
+    from icdc_ros.features.r2d2 import MultiscaleConfig, R2D2Extractor
     if weights is None:
         raise InputError("extractor r2d2 needs --weights (or use r2d2_default for the official weights)")
+    pyramid = {f.name for f in fields(MultiscaleConfig)}
+    conf = {k: options.pop(k) for k in list(options) if k in pyramid}
+    if conf:
+        if "conf" in options:
+            raise InputError("R2D2 options: give either conf or its keys, not both")
+        try:
+            options["conf"] = MultiscaleConfig(**conf)
+        except TypeError as exc:
+            raise InputError(f"R2D2 extractor options {conf}: {exc}") from exc
     return R2D2Extractor(weights, max_keypoints=max_keypoints, device=device, **options)
 
 

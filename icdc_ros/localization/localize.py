@@ -27,7 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from icdc_ros.data.poses_io import write_poses_txt
-from icdc_ros.features.registry import DEFAULT_EXTRACTOR, REGISTRY, Extractor, build_extractor
+from icdc_ros.features.registry import DEFAULT_EXTRACTOR, REGISTRY, Extractor, make_extractor  # noqa: F401
 from icdc_ros.geometry.camera import PinholeCamera
 from icdc_ros.geometry.poses import invert, quat_wxyz_to_xyzw, quat_xyzw_to_wxyz, pose_from_tq, pose_to_tq
 from icdc_ros.localization.pose import PoseConfig, PoseResult, localize_features
@@ -38,22 +38,6 @@ from icdc_ros.sfm.report import pose_errors
 from icdc_ros.utils import InputError, atomic_path, atomic_write_text, check_output_path, logger
 
 RETRIEVALS = ("global", "truth")
-
-
-def make_extractor(name: str, weights: str | Path | None = None, max_keypoints: int = 2048,
-                   options: dict | str | None = None) -> Extractor:
-    """``build_extractor`` with JSON-able options; for R2D2 the keys of ``MultiscaleConfig`` (e.g.
-    ``{"min_size": 200}``: one pyramid level for small images) go into its ``conf``."""
-    opts = json.loads(options) if isinstance(options, str) and options.strip() else dict(options or {})
-    if not isinstance(opts, dict):
-        raise InputError(f"extractor options must be a JSON object, got {options!r}")
-    if canonical_extractor(name) == "r2d2" and opts:
-        from icdc_ros.features.r2d2 import MultiscaleConfig
-        try:
-            opts = {"conf": MultiscaleConfig(**opts)}
-        except TypeError as exc:
-            raise InputError(f"R2D2 extractor options {opts}: {exc}") from exc
-    return build_extractor(name, weights, max_keypoints=max_keypoints, **opts)
 
 
 class Localizer:

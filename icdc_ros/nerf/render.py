@@ -177,21 +177,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--overwrite", action="store_true")
 
 
-def run(args: argparse.Namespace) -> int:
+def render_bag(nerf_dir: Path, bag: Path, out: Path, frames: str = "all", scale: float = 1.0,
+               overwrite: bool = False) -> dict:
+    """The library twin of ``icdc render-depth``: depth files of the bag's frames (DESIGN §5) under ``out``
+    (refused when ``out/<traj>`` exists, unless ``overwrite``); returns counts."""
     from tqdm import tqdm
 
-    if not (0 < args.scale <= 4):
-        raise InputError(f"--scale must be in (0, 4], got {args.scale}")
-    check_output_path(args.out, args.overwrite)
-    traj = bagio.bag_trajectory(args.bag)
-    r = load_renderer(args.nerf, traj)
-    r.check_bag(args.bag)
-    todo = list(bag_frames(args.bag, args.frames, r))
+    if not (0 < scale <= 4):
+        raise InputError(f"--scale must be in (0, 4], got {scale}")
+    traj = bagio.bag_trajectory(bag)
+    check_output_path(Path(out) / traj, overwrite)
+    r = load_renderer(nerf_dir, traj)
+    r.check_bag(bag)
+    todo = list(bag_frames(bag, frames, r))
     misses = 0
     for name, T, cam in tqdm(todo, desc=f"render {traj}"):
-        c = cam.scaled(args.scale)
-        write_depth(args.out, name, r.render_depth(T, c, name))
+        c = cam.scaled(scale)
+        write_depth(out, name, r.render_depth(T, c, name))
         misses += bool(r.last_status)
-        write_intrinsics(args.out, traj, "cam0", c, args.scale)
-    logger.info("%d depth maps of %s → %s (%d without a trained block)", len(todo), traj, args.out, misses)
+        write_intrinsics(out, traj, "cam0", c, scale)
+    logger.info("%d depth maps of %s → %s (%d without a trained block)", len(todo), traj, out, misses)
+    return {"traj": traj, "frames": len(todo), "without_block": misses}
+
+
+def run(args: argparse.Namespace) -> int:
+    check_output_path(args.out, args.overwrite)
+    render_bag(args.nerf, args.bag, args.out, args.frames, args.scale, overwrite=True)
     return 0

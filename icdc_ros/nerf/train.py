@@ -375,8 +375,9 @@ def provenance_of(cfg: NerfConfig, bag_hash: str, map_hash: str, holdout_every: 
 
 
 def train(bags: list[Path], map_dir: Path, out: Path, cfg: NerfConfig, minutes: float, holdout_every: int = 0,
-          shard: tuple[int, int] = (0, 1), overwrite: bool = False) -> list[dict]:
-    """Train every block of every bag's trajectory that belongs to ``shard``; returns their manifests."""
+          shard: tuple[int, int] = (0, 1), overwrite: bool = False, retry_abandoned: bool = False) -> list[dict]:
+    """Train every block of every bag's trajectory that belongs to ``shard``; returns their manifests.
+    Blocks already trained (or abandoned, unless ``retry_abandoned``) from the same inputs are kept."""
     model = find_model(map_dir)
     obs = read_map_observations(model)
     map_hash = model_digest(model)
@@ -413,7 +414,8 @@ def train(bags: list[Path], map_dir: Path, out: Path, cfg: NerfConfig, minutes: 
         path = tdir / f"{b.name}.json"
         if path.is_file():
             old = mf.read_json(path, "block manifest")
-            if old.get("provenance") == prov and old.get("status") in ("trained", "abandoned"):
+            keep = ("trained",) if retry_abandoned else ("trained", "abandoned")
+            if old.get("provenance") == prov and old.get("status") in keep:
                 logger.info("%s/%s already %s; skipped", fr.traj, b.name, old["status"])
                 manifests.append(old)
                 continue
@@ -431,6 +433,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--shard", metavar="i/N", help="train only blocks j with j mod N = i")
     parser.add_argument("--config", type=Path, metavar="JSON", help="NerfConfig overrides (JSON object)")
     parser.add_argument("--overwrite", action="store_true", help="retrain stale blocks (other inputs/config)")
+    parser.add_argument("--retry-abandoned", action="store_true",
+                        help="train the blocks abandoned by an earlier run again (e.g. one starved by a loaded CPU)")
 
 
 def load_config(path: Path | None) -> NerfConfig:
@@ -445,7 +449,7 @@ def run(args: argparse.Namespace) -> int:
     if args.holdout_every < 0 or args.holdout_every == 1:
         raise InputError("--holdout-every must be 0 (none) or >= 2")
     mans = train(args.bags, args.map, args.out, load_config(args.config), args.minutes, args.holdout_every,
-                 parse_shard(args.shard), args.overwrite)
+                 parse_shard(args.shard), args.overwrite, args.retry_abandoned)
     for m in mans:
         logger.info("%s/%s: %s %s", m["traj"], m["name"], m["status"], m.get("reason") or
                     f"keypoint depth error {m.get('keypoint_error_m', float('nan')):.3f} m")

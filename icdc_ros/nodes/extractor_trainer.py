@@ -36,6 +36,8 @@ PARAMS = {
     "min_pairs": Param(4, "start training once this many training pairs are known"),
     "max_steps": Param(0, "stop training after this many steps (0 = never)"),
     "checkpoint_every_steps": Param(50, "write and announce a checkpoint every this many steps"),
+    "pause_after_checkpoint": Param(False, "stop stepping after each checkpoint until ``paused`` is set False again "
+                                           "(a launch script localizes with the checkpoint first)"),
     "train_period_s": Param(0.0, "pause between training steps (one step per timer callback)"),
     "poll_period_s": Param(2.0, "period of re-reading the manifests"),
     "diagnostics_period_s": Param(5.0, "period of the /diagnostics status"),
@@ -77,6 +79,7 @@ class ExtractorTrainerNode(Node):
         self.val_loss: float | None = None
         self.replay: deque[int] = deque(maxlen=max(int(self.p["replay_size"]), 1))
         self.trainer: Trainer | None = None
+        self.paused = False  # True: no training step (a launch script serialises CPU work around checkpoints)
         try:
             self.dataset = CorrespondenceDataset(self.p["data_dirs"], require=False)
             out = Path(self.p["out_dir"])
@@ -112,7 +115,7 @@ class ExtractorTrainerNode(Node):
 
     def _train(self) -> None:
         t = self.trainer
-        if t is None or len(t.pool) < int(self.p["min_pairs"]):
+        if t is None or self.paused or len(t.pool) < int(self.p["min_pairs"]):
             return
         if int(self.p["max_steps"]) and t.step >= int(self.p["max_steps"]):
             self._train_timer.cancel()
@@ -135,6 +138,7 @@ class ExtractorTrainerNode(Node):
         msg = dict(path=info["path"], step=info["step"], sha256=info["sha256"], extractor=self.trainer.cfg.extractor)
         self.ckpt_pub.publish(String(data=json.dumps(msg)))
         self.announced.append(msg)
+        self.paused = self.paused or bool(self.p["pause_after_checkpoint"])
         self.get_logger().info(f"checkpoint step {info['step']}: {info['path']}")
         return msg
 

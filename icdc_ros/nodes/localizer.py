@@ -58,6 +58,7 @@ PARAMS = {
     "follow_checkpoints": Param(True, "re-describe the map and switch networks on a new checkpoint"),
     "swap_period_s": Param(0.05, "how often the executor checks for a re-described map to swap in"),
     "qos_depth": Param(30, "keep-last depth of the image subscriptions"),
+    "every": Param(1, "localize every N-th frame received per network (the count restarts at each network switch)"),
     "executor": Param("events", "executor main() spins the node in: events | single"),
 }
 
@@ -75,7 +76,8 @@ class LocalizerNode(Node):
         self._lock = threading.Lock()
         self._worker: threading.Thread | None = None
         self._queued: dict | None = None
-        self._done: deque[int] = deque(maxlen=1000)  # stamps already localized
+        self._done: deque[int] = deque(maxlen=1000)  # stamps already localized with the current network
+        self._seen = 0  # frames received since the last network switch (for ``every``)
         try:
             images = map_images(p["map_dir"], p["map_bags"] or None)
             m = load_map(p["map_dir"], images)
@@ -123,6 +125,9 @@ class LocalizerNode(Node):
         if stamp_ns in self._done:
             return  # the synchroniser may complete one stamp twice (a repeated camera_info)
         self._done.append(stamp_ns)
+        self._seen += 1
+        if (self._seen - 1) % max(int(self.p["every"]), 1):
+            return
         if self.loc is None:
             self.diagnostics.publish(ERROR, f"{name}: not localized: no usable map ({self.errors[0] if self.errors else ''})"[:300])
             return
@@ -194,6 +199,8 @@ class LocalizerNode(Node):
         self._worker = None
         if new is not None:
             old, self.loc = self.network, new
+            self._done.clear()  # a replayed frame is localized again with the new network
+            self._seen = 0
             self._report_checkpoint(info, True, f"switched from {old} to {new.network_id} (step {info.get('step')})")
         else:
             self._report_checkpoint(info, False, f"checkpoint {info.get('path')} failed to load, keeping "

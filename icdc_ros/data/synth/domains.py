@@ -117,4 +117,8 @@ PRESETS: dict[str, Preset] = {p.name: p for p in (
     Preset("default", 400, 200, 100, 110.0, rate_hz=10.0),
     Preset("test", 96, 48, 8, 14.0, rate_hz=10.0,
            places=(PlaceSpec("P1", "straight", (TrajectorySpec("sunny"), TrajectorySpec("snow", ("barrier",)))),)),
+    # two tiny places (train on one, test on the other): the experiment's and the main job's tests
+    Preset("test_split", 96, 48, 10, 16.0, rate_hz=10.0, stereo=False,
+           places=(PlaceSpec("P1", "straight", (TrajectorySpec("sunny"), TrajectorySpec("snow", ("barrier",)))),
+                   PlaceSpec("P2", "straight", (TrajectorySpec("overcast"), TrajectorySpec("night", ("van",)))))),
 )}

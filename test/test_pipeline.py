@@ -1,0 +1,117 @@
+"""The online graph (launch_scripts/pipeline.py) on the synthetic test preset: player → renderer →
+generator → trainer, with the localizer following the trainer's checkpoints, all in one executor.
+Tiny NeRF (seconds of training on a truth-derived TEST map), 2 R2D2 steps from the official weights."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from icdc_ros.data.player import find_bags
+from icdc_ros.utils import InputError
+
+pytest.importorskip("rclpy")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from launch_scripts.pipeline import OnlineConfig, run_online_graph  # noqa: E402
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+@pytest.fixture(scope="module")
+def setup(synth_test_dir, tmp_path_factory) -> dict:
+    """Bags of the test preset, a tiny NeRF of both trajectories and the truth-derived map's poses.txt."""
+    from icdc_ros.data import bagio
+    from icdc_ros.nerf.config import NerfConfig
+    from icdc_ros.nerf.testmap import write_truth_map
+    from icdc_ros.nerf.train import train
+
+    bags, _ = find_bags([synth_test_dir / "bags"])
+    by_traj = {bagio.bag_trajectory(b): b for b in bags}
+    assert sorted(by_traj) == ["P1_snow", "P1_sunny"]
+    root = tmp_path_factory.mktemp("pipeline")
+    model = write_truth_map(list(by_traj.values()), root / "map", per_frame=100)
+    tiny = NerfConfig(hash_levels=4, hash_log2_size=9, hidden=16, grid_resolution=16, rays_per_step=128,
+                      depth_rays_per_step=64, n_candidates=16, n_fine=8, max_tries=1, keypoint_error_threshold_m=1e3)
+    mans = train(list(by_traj.values()), root / "map", root / "nerf", tiny, 0.03)
+    assert mans and all(m["status"] == "trained" for m in mans)
+    return {"bags": by_traj, "nerf": root / "nerf", "poses": model / "poses.txt", "root": root}
+
+
+def _cfg(**kw) -> OnlineConfig:
+    return OnlineConfig(**{**dict(train_steps=2, checkpoint_every_steps=2, batch=1, crop=40, query_every=1, map_every=1,
+                                  ref_spacing_m=4.0, min_inliers=8, k=3, max_keypoints=256, timeout_s=150.0,
+                                  idle_s=5.0), **kw})
+
+
+@pytest.mark.timeout(240, method="thread")
+def test_online_graph_trains_and_localizes_with_both_networks(setup, shared_data, tmp_path):
+    import torch
+
+    from icdc_ros.features.r2d2 import load_r2d2
+
+    weights = shared_data / "r2d2" / "r2d2_WASF_N16.pt"
+    b = setup["bags"]
+    out = tmp_path / "online"
+    res = run_online_graph([b["P1_sunny"], b["P1_snow"]], b["P1_snow"], [b["P1_sunny"]],
+                           {"P1_sunny": setup["nerf"], "P1_snow": setup["nerf"]}, [setup["poses"]], out, weights, _cfg())
+    assert res["finished"] and not res["timed_out"], res["timeline"]
+    # stream: every frame played was rendered and reached the generator; pairs written to the dataset
+    assert res["player"]["frames_played"] == 16 == res["depth"]["rendered"] == res["correspondences"]["frames_in"]
+    assert res["depth"]["latency_ms_median"] > 0
+    c = res["correspondences"]
+    assert c["pairs"] == c["intra"] + c["cross"] > 0
+    lines = (out / "correspondences" / "manifest.jsonl").read_text().splitlines()
+    assert len(lines) == c["pairs"] and Path(res["dataset"]) == out / "correspondences"
+    # training: 2 steps from the official weights, a checkpoint that differs from them
+    t = res["training"]
+    assert t["steps"] == 2 and t["checkpoints_published"] == 1 and t["announced"][-1]["step"] == 2
+    assert t["held_out_loss_first"] is not None and np.isfinite(t["held_out_loss_last"])
+    ckpt = torch.load(res["checkpoint"], weights_only=True)
+    assert Path(res["checkpoint"]) == out / "checkpoints" / "latest.pt" and ckpt["step"] == 2
+    init = load_r2d2(weights, "cpu").state_dict()
+    diff = max(float((ckpt["state_dict"][k].float() - v.float()).abs().max()) for k, v in init.items() if v.is_floating_point())
+    assert diff > 0
+    # localization: every query frame with the official network, then again with the trained checkpoint
+    L = res["localization"]
+    nets = [(s["network"], s["step"], s["queries"]) for s in L["per_network"]]
+    assert len(nets) == 2 and nets[0][1] == 0 and nets[1][1] == 2 and nets[0][0] != nets[1][0]
+    assert all(q == 8 for _, _, q in nets)
+    assert nets[1][0].endswith(t["announced"][-1]["sha256"][:16])
+    recs = [json.loads(x) for x in (out / "localization" / "queries.jsonl").read_text().splitlines()]
+    assert len(recs) == 16 and {r["network"] for r in recs} == {n for n, _, _ in nets}
+    assert sum(r["ok"] for r in recs) > 0
+    ok = [r for r in recs if r["ok"]]
+    assert all("position_error_m" in r and r["position_error_m"] >= 0 for r in ok)
+    # pictures: image | rendered | true depth per training trajectory, with the error
+    for traj in ("P1_sunny", "P1_snow"):
+        per = res["depth"]["per_trajectory"][traj]
+        assert per["frames"] == 8 and per["median_abs_error_m"] is not None
+        assert (out / f"depth_{traj}.png").stat().st_size > 5_000
+    assert [e["event"] for e in res["timeline"]][-1] == "done"
+    json.dumps(res)  # JSON-able
+
+
+def test_bad_inputs_are_refused_before_any_node(setup, tmp_path):
+    b = setup["bags"]
+    args = ([b["P1_sunny"], b["P1_snow"]], b["P1_snow"], [b["P1_sunny"]])
+    weights = tmp_path / "missing.pt"
+    with pytest.raises(InputError, match="R2D2 weights"):
+        run_online_graph(*args, {"P1_sunny": setup["nerf"], "P1_snow": setup["nerf"]}, [setup["poses"]],
+                         tmp_path / "o1", weights, _cfg())
+    weights.write_bytes(b"x")
+    with pytest.raises(InputError, match="no NeRF for training trajectory P1_snow"):
+        run_online_graph(*args, {"P1_sunny": setup["nerf"]}, [setup["poses"]], tmp_path / "o2", weights, _cfg())
+    with pytest.raises(InputError, match="poses file"):
+        run_online_graph(*args, {"P1_sunny": setup["nerf"], "P1_snow": setup["nerf"]}, [tmp_path / "nope.txt"],
+                         tmp_path / "o3", weights, _cfg())
+    assert not any(tmp_path.glob("o*"))  # nothing written
+
+
+def test_cli_help(repo_root):
+    proc = subprocess.run([sys.executable, str(repo_root / "launch_scripts" / "pipeline.py"), "--help"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0 and "--train-steps" in proc.stdout and "--r2d2-options" in proc.stdout
