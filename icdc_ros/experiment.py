@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from icdc_ros.benchmark.plots import plot_methods_cdf
 from icdc_ros.data import bagio
 from icdc_ros.utils import InputError, atomic_write_text, cpu_model, logger
 
@@ -386,34 +387,6 @@ def _torch_version() -> str:
 
 
 # --- figures and report -------------------------------------------------------------------------------
-
-def plot_methods_cdf(results: dict[str, Path], path: Path, title: str) -> None:
-    """One CDF per method of the pooled per-pair errors: cross solid, intra dashed (one colour per method)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from icdc_ros.utils import atomic_path
-
-    fig, ax = plt.subplots(figsize=(7, 4.5), dpi=120)
-    for i, (method, f) in enumerate(results.items()):
-        if not Path(f).is_file():
-            continue
-        pairs = json.loads(Path(f).read_text())["pairs"]
-        for intra, ls in ((False, "-"), (True, "--")):
-            e = np.sort([p["error_deg"] for p in pairs if (p["reference"] == p["query"]) == intra])
-            if len(e):
-                ax.step(np.r_[0, e], np.r_[0, np.arange(1, len(e) + 1) / len(e)], where="post", ls=ls, color=f"C{i}",
-                        label=f"{method} ({'intra' if intra else 'cross'})")
-    ax.set(xlim=(0, 30), ylim=(0, 1), xlabel="error = max(rotation, translation direction) [°]",
-           ylabel="fraction of pairs", title=f"{title}: cross solid, intra dashed")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=6, ncol=2)
-    fig.tight_layout()
-    with atomic_path(Path(path)) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
 
 
 def plot_dataset_pair(data_dir: Path, path: Path) -> Path | None:

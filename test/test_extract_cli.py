@@ -110,3 +110,27 @@ def test_bad_inputs_are_named(images, random_weights, tmp_path, caplog):
     caplog.clear()
     assert _run("--extractor", "r2d2", "--weights", wide, "--out", tmp_path / "y.h5", images / "gray.png") == 2
     assert "does not fit Quad_L2Net_ConfCFS" in caplog.text and "shape mismatch" in caplog.text
+
+
+def test_make_extractor_options_and_cache(random_weights, images):
+    from icdc_ros.features.registry import CachedExtractor, make_extractor
+
+    img = cv2.imread(str(images / "gray.png"), cv2.IMREAD_GRAYSCALE)
+    # the official pyramid refuses a 300-px-wide image (min size 256 < 300 is fine, 400 is not)
+    ex = make_extractor("r2d2", random_weights, 50, '{"min_size": 400}')
+    assert ex.conf.min_size == 400
+    with pytest.raises(InputError, match="too small"):
+        ex.extract(img)
+    with pytest.raises(InputError, match="JSON object"):
+        make_extractor("r2d2", random_weights, 50, "[1]")
+    with pytest.raises(InputError, match="R2D2 extractor options"):
+        make_extractor("r2d2", random_weights, 50, {"min_sise": 100})
+    calls = []
+    inner = make_extractor("r2d2", random_weights, 50, {"min_size": 100})
+    orig = inner.extract
+    inner.extract = lambda im: calls.append(1) or orig(im)
+    cached = CachedExtractor(inner)
+    a, b = cached.extract(img), cached.extract(img.copy())
+    assert len(calls) == 1 and np.array_equal(a["keypoints"], b["keypoints"])
+    cached.extract(img[:, ::-1].copy())  # other content: extracted again
+    assert len(calls) == 2 and cached.name == inner.name and cached.descriptor_dim == 128

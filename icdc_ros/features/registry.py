@@ -127,7 +127,10 @@ def _r2d2(weights, max_keypoints, device, **options):
             options["conf"] = MultiscaleConfig(**conf)
         except TypeError as exc:
             raise InputError(f"R2D2 extractor options {conf}: {exc}") from exc
-    return R2D2Extractor(weights, max_keypoints=max_keypoints, device=device, **options)
+    try:
+        return R2D2Extractor(weights, max_keypoints=max_keypoints, device=device, **options)
+    except TypeError as exc:  # an option that is neither a pyramid key nor an R2D2Extractor argument
+        raise InputError(f"R2D2 extractor options {sorted(options)}: {exc}") from exc
 
 
 register("r2d2", R2D2_DEFAULT_WEIGHTS, "R2D2 multiscale; --weights CKPT (official weights by default)")(_r2d2)
