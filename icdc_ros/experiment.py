@@ -211,6 +211,10 @@ class Experiment:
             poses = "truth" if all(has_truth(b) for b in test_bags) else "map"
         self.bench_poses = poses
         self._default_ex = None
+        run_file = self.run_dir / "run.json"  # when the run began (kept by --resume)
+        if not run_file.is_file():
+            atomic_write_text(run_file, json.dumps({"started_utc": datetime.now(timezone.utc).isoformat(timespec="seconds")}))
+        self.started_utc = json.loads(run_file.read_text())["started_utc"]
         self.timings: dict[str, float] = self.load_timings()
 
     # stage helpers: each returns its output, skipping work whose output exists
@@ -351,7 +355,8 @@ class Experiment:
         for method, why in self.unavailable.items():
             per_method.setdefault(method, {"unavailable": why})
         report = {
-            "command": "icdc experiment", "started_utc": datetime.fromtimestamp(t0, timezone.utc).isoformat(timespec="seconds"),
+            "command": "icdc experiment", "started_utc": self.started_utc,
+            "invocation_utc": datetime.fromtimestamp(t0, timezone.utc).isoformat(timespec="seconds"),
             "machine": f"{cpu_model()}, torch {_torch_version()}", "config": asdict(self.cfg) | {"methods": list(self.cfg.methods)},
             "places": {p: [str(b) for b in bs] for p, bs in self.places.items()}, "train_places": self.train_places,
             "test_place": self.test_place, "bench_poses": self.bench_poses, "r2d2_weights": str(self.weights),

@@ -32,6 +32,10 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+# The main job owns the machine: every core for torch (the NeRF code defaults to one thread, right only when
+# other jobs share the cores). Measured on the idle 2-core machine, 2 threads vs 1: NeRF render 0.5 vs 0.9 s
+# per 50×25 frame, R2D2 extraction 0.7 vs 1.4 s per 200×100 frame, a training step 3.6 vs 6.6 s (4 × 128²).
+os.environ.setdefault("ICDC_TORCH_THREADS", str(os.cpu_count() or 1))
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -89,6 +93,27 @@ def methods_tables(methods: dict, spread: bool = False) -> list[str]:
     return lines
 
 
+def online_lines(on: dict) -> list[str]:
+    """The online graph's summary (report.json ``online.summary``, full timeline there) in a few lines."""
+    if "error" in on:
+        return [f"**The online graph failed**: {on['error']}"]
+    st, pl, d, c, t = (on.get(k, {}) for k in ("stages", "player", "depth", "correspondences", "training"))
+    lines = [f"- {on.get('end_reason', '')} in {on.get('graph_wall_s', 0):.0f} s: "
+             + ", ".join(f"{k.removesuffix('_s')} {v:.0f} s" for k, v in st.items() if k != "graph_s"),
+             f"- played {pl.get('frames_played')} frames ({pl.get('messages')} messages); rendered {d.get('rendered')} "
+             f"depth maps at scale {d.get('render_scale')} ({_f(d.get('latency_ms_median'), '{:.0f}')} ms median)",
+             f"- {c.get('pairs')} correspondence pairs ({c.get('intra')} intra, {c.get('cross')} cross), "
+             f"{100 * (c.get('mean_valid_ratio') or 0):.1f} % of depth pixels kept by the loop/depth tests",
+             f"- {t.get('steps')} training steps ({_f(t.get('s_per_step'), '{:.1f}')} s each), held-out loss "
+             f"{_f(t.get('held_out_loss_first'), '{:.4f}')} → {_f(t.get('held_out_loss_last'), '{:.4f}')}"]
+    loc = on.get("localization") or {}
+    for r in loc.get("per_network", []):
+        lines.append(f"- localizer on {loc.get('query_trajectory')} with step {r.get('step')} ({r.get('network')}): "
+                     f"{r.get('localized')}/{r.get('queries')} localized, median error "
+                     f"{_f(r.get('median_position_error_m'), '{:.2f}')} m / {_f(r.get('median_rotation_error_deg'), '{:.1f}')}°")
+    return lines
+
+
 def write_report(run_dir: Path, report: dict) -> None:
     L = [f"# icdc_ros main job — {report['name']}", "",
          f"Run {report['started_utc']} on {report['machine']}, commit `{report['commit']}`, "
@@ -99,9 +124,9 @@ def write_report(run_dir: Path, report: dict) -> None:
          "`correspondence_generator` (α = 2 px, β = 15 cm) → `extractor_trainer` (R2D2 from the official weights), "
          f"while `localizer` localized `{report.get('query', '—')}` and followed the trainer's checkpoints; then the "
          "relative and absolute benchmarks of `r2d2_default` and the freshly trained `r2d2_icdc` on the test place.", ""]
-    on = report.get("online")
+    on = (report.get("online") or {}).get("summary")
     if on:
-        L += ["## Online graph", "", "```", json.dumps(on.get("summary", {}), indent=1), "```", ""]
+        L += ["## Online graph", ""] + online_lines(on) + [""]
     L += ["## This run: relative pose (Table II layout), absolute pose (Table IV layout)", ""]
     L += methods_tables(report["methods"])
     L += ["", "![CDF](cdf.png)", "", "Cross-domain pairs solid, intra-domain dashed.", ""]
@@ -187,7 +212,8 @@ def main(argv: list[str] | None = None) -> int:
                                nerf_config=nerf_config, max_keypoints=args.max_keypoints, r2d2_options=r2d2_options)
         run_dir.mkdir(parents=True)
         exp = Experiment(bags, run_dir, cfg, args.bags if args.bags.is_dir() else None)
-        ocfg = OnlineConfig(**{"max_keypoints": args.max_keypoints, "r2d2_options": r2d2_options, **online_over})
+        ocfg = OnlineConfig(**{"max_keypoints": args.max_keypoints, "r2d2_options": r2d2_options,
+                               "torch_threads": int(os.environ["ICDC_TORCH_THREADS"]), **online_over})
     except (InputError, TypeError, json.JSONDecodeError) as exc:
         logger.error("%s", exc)
         return 2
