@@ -178,6 +178,21 @@ def gap_reduction(default: dict, trained: dict, min_gap: float = 5.0) -> tuple[f
     return float(100 * (cross_t - cross_d) / gap), ""
 
 
+def assign_gap_reductions(per_method: dict[str, dict]) -> None:
+    """Set ``gap_reduction_auc20`` and ``gap_reduction_reason`` of every benchmarked method (mean-leaf
+    summaries with their ``family``), each against its family's default (``FAMILY_DEFAULT``)."""
+    for method, r in per_method.items():
+        if "relative" not in r:
+            continue
+        ref = FAMILY_DEFAULT[r["family"]]
+        if method == ref:
+            r["gap_reduction_auc20"], r["gap_reduction_reason"] = None, "the family's reference"
+        elif "relative" not in per_method.get(ref, {}):
+            r["gap_reduction_auc20"], r["gap_reduction_reason"] = None, f"{ref} was not run"
+        else:
+            r["gap_reduction_auc20"], r["gap_reduction_reason"] = gap_reduction(per_method[ref], r)
+
+
 # --- the experiment ---------------------------------------------------------------------------------
 
 class Experiment:
@@ -342,14 +357,7 @@ class Experiment:
 
     def report(self, done: dict[str, dict], pending: list[str], t0: float) -> dict:
         per_method = {m: dict(done[m]) for m in METHODS if m in done}  # the paper's order
-        for method, r in per_method.items():
-            ref = FAMILY_DEFAULT[r["family"]]
-            if method == ref:
-                r["gap_reduction_auc20"], r["gap_reduction_reason"] = None, "the family's reference"
-            elif ref not in per_method:
-                r["gap_reduction_auc20"], r["gap_reduction_reason"] = None, f"{ref} was not run"
-            else:
-                r["gap_reduction_auc20"], r["gap_reduction_reason"] = gap_reduction(per_method[ref], r)
+        assign_gap_reductions(per_method)
         for method in pending:
             per_method[method] = {"unavailable": "pending: not run yet (the run was interrupted; --resume finishes it)"}
         for method, why in self.unavailable.items():
@@ -413,38 +421,46 @@ def plot_dataset_pair(data_dir: Path, path: Path) -> Path | None:
                      matches_to_aflow(s.matches, h, w), f"{e['frame_i']} ↔ {e['frame_j']}")
 
 
-def _pm(leaf: dict, fmt: str = "{:.1f}") -> str:
+def _pm(leaf, fmt: str = "{:.1f}") -> str:
+    """A number, or a ``{"mean", "std", "n"}`` leaf as mean ± std (mean alone for one run)."""
+    if not isinstance(leaf, dict):
+        return fmt.format(leaf)
     if leaf["n"] > 1:
         return (fmt + " ± " + fmt).format(leaf["mean"], leaf["std"])
     return fmt.format(leaf["mean"])
+
+
+def methods_tables(methods: dict[str, dict], heading: str = "##") -> list[str]:
+    """Markdown lines of Table II (relative AUC / median, intra vs cross, gap reduction) and Table IV
+    (absolute) for per-method summaries, plain numbers or mean-leaf ones (the experiment's and the main job's)."""
+    lines = [f"{heading} Relative pose (Table II layout): AUC @ 5 / 10 / 20° in %, median error °", "",
+             "| method | intra AUC | intra median | cross AUC | cross median | gap reduction @20° |",
+             "|---|---|---|---|---|---|"]
+    for m, r in methods.items():
+        if "unavailable" in r:
+            lines.append(f"| {m} | — | — | — | — | unavailable: {r['unavailable']} |")
+            continue
+        rel = r["relative"]
+        auc = lambda k: " / ".join(_pm(rel[k][f"auc{t}"]) for t in (5, 10, 20))  # noqa: E731
+        gr = r.get("gap_reduction_auc20")
+        lines.append(f"| {m} | {auc('intra')} | {_pm(rel['intra']['median_deg'])} | {auc('cross')} | "
+                     f"{_pm(rel['cross']['median_deg'])} | {'—' if gr is None else f'{gr:.0f} %'}"
+                     f"{'' if gr is not None else ' (' + r.get('gap_reduction_reason', '') + ')'} |")
+    lines += ["", f"{heading} Absolute pose (Table IV layout): % localized within 0.25 m, 2° / 0.5 m, 5° / 5 m, 10°", "",
+              "| method | intra | cross |", "|---|---|---|"]
+    for m, r in methods.items():
+        if "absolute" in r:
+            lines.append(f"| {m} | " + " | ".join(" / ".join(_pm(v) for v in r["absolute"][k].values())
+                                                 for k in ("intra", "cross")) + " |")
+    return lines
 
 
 def report_markdown(report: dict) -> str:
     lines = [f"# icdc experiment — train on {', '.join(report['train_places'])}, test on {report['test_place']}", "",
              f"Run {report['started_utc']} on {report['machine']}, {report['stages_s']:.0f} s of stages "
              f"(this invocation {report['elapsed_s']:.0f} s); "
-             f"{report['config']['seeds']} seed(s), mean ± std over seeds; benchmark poses: {report['bench_poses']}.", "",
-             "## Relative pose (Table II layout): AUC @ 5 / 10 / 20° in %, median error °", "",
-             "| method | intra AUC | intra median | cross AUC | cross median | gap reduction @20° |",
-             "|---|---|---|---|---|---|"]
-    for m, r in report["methods"].items():
-        if "unavailable" in r:
-            lines.append(f"| {m} | — | — | — | — | unavailable: {r['unavailable']} |")
-            continue
-        rel = r["relative"]
-        auc = lambda k: " / ".join(_pm(rel[k][f"auc{t}"]) for t in (5, 10, 20))  # noqa: E731
-        gr = r["gap_reduction_auc20"]
-        lines.append(f"| {m} | {auc('intra')} | {_pm(rel['intra']['median_deg'])} | {auc('cross')} | "
-                     f"{_pm(rel['cross']['median_deg'])} | {'—' if gr is None else f'{gr:.0f} %'}"
-                     f"{'' if gr is not None else ' (' + r['gap_reduction_reason'] + ')'} |")
-    lines += ["", "## Absolute pose (Table IV layout): % localized within 0.25 m, 2° / 0.5 m, 5° / 5 m, 10°", "",
-              "| method | intra | cross |", "|---|---|---|"]
-    for m, r in report["methods"].items():
-        if "unavailable" in r:
-            continue
-        ab = r["absolute"]
-        lines.append(f"| {m} | " + " | ".join(" / ".join(_pm(v) for v in ab[k].values()) for k in ("intra", "cross"))
-                     + " |")
+             f"{report['config']['seeds']} seed(s), mean ± std over seeds; benchmark poses: {report['bench_poses']}.", ""]
+    lines += methods_tables(report["methods"])
     pairs = next((r["relative"]["cross"]["pairs"]["mean"] for r in report["methods"].values() if "relative" in r), 0)
     lines += ["", f"Cross-domain pairs per run: {pairs:.0f}. Figures: `cdf.png` (cross solid, intra dashed), "
               "`correspondences.png` (an iCDC training pair).", "",
@@ -524,5 +540,6 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["METHODS", "ExperimentConfig", "Experiment", "evaluate_method", "gap_reduction", "mean_spread", "run",
+__all__ = ["METHODS", "ExperimentConfig", "Experiment", "evaluate_method", "gap_reduction", "assign_gap_reductions",
+           "methods_tables", "mean_spread", "run",
            "add_arguments"]

@@ -43,8 +43,8 @@ sys.path.insert(0, str(REPO))
 from icdc_ros.data import bagio  # noqa: E402
 from icdc_ros.data.player import find_bags  # noqa: E402
 from icdc_ros.data.summary import plot_overview, summaries_to_json, summarize_bag  # noqa: E402
-from icdc_ros.experiment import (Experiment, ExperimentConfig, gap_reduction, mean_spread, plot_dataset_pair,  # noqa: E402
-                                 plot_methods_cdf)
+from icdc_ros.experiment import (Experiment, ExperimentConfig, assign_gap_reductions, mean_spread,  # noqa: E402
+                                 methods_tables, plot_dataset_pair, plot_methods_cdf)
 from icdc_ros.utils import InputError, atomic_write_text, cpu_model, logger, setup_logging  # noqa: E402
 
 EXPERIMENT_REPORT = REPO / "bench" / "experiment" / "report.json"
@@ -66,31 +66,6 @@ def machine() -> str:
 
 def _f(x, fmt="{:.1f}") -> str:
     return "—" if x is None else fmt.format(x)
-
-
-def methods_tables(methods: dict, spread: bool = False) -> list[str]:
-    """Table II (relative AUC / median, intra vs cross) and Table IV (absolute) rows of per-method summaries."""
-    leaf = (lambda v: f"{v['mean']:.1f} ± {v['std']:.1f}" if v.get("n", 1) > 1 else f"{v['mean']:.1f}") if spread \
-        else (lambda v: f"{v:.1f}")
-    lines = ["| method | intra AUC @5/10/20° | intra median ° | cross AUC @5/10/20° | cross median ° | gap reduction @20° |",
-             "|---|---|---|---|---|---|"]
-    for m, r in methods.items():
-        if "unavailable" in r:
-            lines.append(f"| {m} | unavailable: {r['unavailable']} | | | | |")
-            continue
-        rel = r["relative"]
-        auc = lambda k: " / ".join(leaf(rel[k][f"auc{t}"]) for t in (5, 10, 20))  # noqa: E731
-        gr = r.get("gap_reduction_auc20")
-        lines.append(f"| {m} | {auc('intra')} | {leaf(rel['intra']['median_deg'])} | {auc('cross')} | "
-                     f"{leaf(rel['cross']['median_deg'])} | "
-                     f"{_f(gr, '{:.0f} %') if gr is not None else '— (' + r.get('gap_reduction_reason', '') + ')'} |")
-    lines += ["", "Absolute pose (Table IV layout): % localized within 0.25 m, 2° / 0.5 m, 5° / 5 m, 10°", "",
-              "| method | intra | cross |", "|---|---|---|"]
-    for m, r in methods.items():
-        if "absolute" in r:
-            lines.append(f"| {m} | " + " | ".join(" / ".join(leaf(v) for v in r["absolute"][k].values())
-                                                 for k in ("intra", "cross")) + " |")
-    return lines
 
 
 def online_lines(on: dict) -> list[str]:
@@ -127,8 +102,7 @@ def write_report(run_dir: Path, report: dict) -> None:
     on = (report.get("online") or {}).get("summary")
     if on:
         L += ["## Online graph", ""] + online_lines(on) + [""]
-    L += ["## This run: relative pose (Table II layout), absolute pose (Table IV layout)", ""]
-    L += methods_tables(report["methods"])
+    L += ["## This run", ""] + methods_tables(report["methods"], "###")
     L += ["", "![CDF](cdf.png)", "", "Cross-domain pairs solid, intra-domain dashed.", ""]
     for png, cap in (("correspondences.png", "an iCDC correspondence pair written by the online graph"),):
         if (run_dir / png).is_file():
@@ -140,7 +114,7 @@ def write_report(run_dir: Path, report: dict) -> None:
     if exp:
         L += [f"From `{exp['path']}`: `{exp['command']}` run {exp['started_utc']} on {exp['machine']} "
               f"({exp['seeds']} seed(s), mean ± std).", ""]
-        L += methods_tables(exp["methods"], spread=True)
+        L += methods_tables(exp["methods"], "###")
     else:
         L.append(report.get("experiment_missing", "no cached experiment results"))
     L += ["", "## Trajectories", "", "| bag | trajectory | domain | frames | distance m | GNSS anchors | pose err median m |",
@@ -269,12 +243,8 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             run = stage("benchmark_s", evaluate_method, m, "r2d2", w, test_bags, poses_for_bench,
                         run_dir / "bench" / m / "seed0", 0, args.max_keypoints, r2d2_options)
-            methods[m] = {**mean_spread([run]), "weights": str(w)}
-        if "relative" in methods.get("r2d2_icdc", {}) and "relative" in methods["r2d2_default"]:
-            methods["r2d2_default"]["gap_reduction_auc20"] = None
-            methods["r2d2_default"]["gap_reduction_reason"] = "the reference"
-            methods["r2d2_icdc"]["gap_reduction_auc20"], methods["r2d2_icdc"]["gap_reduction_reason"] = \
-                gap_reduction(methods["r2d2_default"], methods["r2d2_icdc"])
+            methods[m] = {**mean_spread([run]), "family": "r2d2", "weights": str(w)}
+        assign_gap_reductions(methods)
         plot_methods_cdf({m: run_dir / "bench" / m / "seed0" / "relative" / "results.json" for m in methods
                           if "relative" in methods[m]}, run_dir / "cdf.png", f"relative pose on {exp.test_place}")
         if (run_dir / "online" / "correspondences").is_dir():
