@@ -65,11 +65,78 @@ def test_refine_map_layout_and_quality(map_dir, place):
     assert len(read_poses_txt(pair_dirs[0] / "poses.txt")) == 24
 
 
-@pytest.mark.xfail(reason="issue 3 gap: GNSS noise (3 cm/axis) dominates the initial error on this data; "
-                          "fixed anchors cannot halve it (see bench/NOTES_maps.md)", strict=True)
+@pytest.mark.xfail(reason="issue 3 gap: at 192×96 the visual constraints are weaker than the GNSS (3 cm/axis) and "
+                          "the VIO; with 6 anchors even a perfect shape could not halve it (see bench/NOTES_maps.md)",
+                   strict=True)
 def test_refinement_halves_median_position_error(map_dir):
     t = json.loads((map_dir / "joint" / "report.json").read_text())["truth"]
     assert t["median_position_ratio"] <= 0.5
+
+
+def test_priors_refinement_cuts_the_position_error_at_400px(tmp_path_factory):
+    """From 320 px width on, ``--anchors auto`` ties the poses to the GNSS and VIO positions by priors:
+    three 24-frame trajectories at 400×200 (before ≈ 4.2 cm median; priors ×0.75, fixed anchors ×1.2)."""
+    from icdc_ros.data.synth import generate
+    from icdc_ros.data.synth.domains import PlaceSpec, Preset, TrajectorySpec
+    p = Preset("t400", 400, 200, 24, 48.0, rate_hz=5.0, stereo=False,
+               places=(PlaceSpec("P1", "straight", tuple(TrajectorySpec(d) for d in ("sunny", "overcast", "dusk"))),))
+    bags = sorted((generate(tmp_path_factory.mktemp("synth400") / "s", p, seed=0, supersample=1) / "bags" / "P1").iterdir())
+    out = tmp_path_factory.mktemp("map400") / "m"
+    assert cli(["refine-map", "--bags", *map(str, bags), "--out", str(out)]) == 0
+    rep = json.loads((out / "joint" / "report.json").read_text())
+    assert rep["refinement"]["anchors"] == "priors"
+    t = rep["truth"]
+    assert t["before"]["position_m"]["median"] > 0.03
+    assert t["median_position_ratio"] < 0.85
+    assert t["after"]["rotation_deg"]["median"] < 0.15
+
+
+def _line_model(n: int = 8):
+    """A pycolmap model of ``n`` cameras along x (a straight drive) with points around them."""
+    from icdc_ros.geometry.camera import PinholeCamera
+    from icdc_ros.geometry.poses import make_pose
+    from icdc_ros.sfm import triangulate as tri
+    from icdc_ros.data.synth.trajectories import R_BODY_CAM
+    cam = PinholeCamera(400, 200, 250.0, 250.0, 199.5, 99.5)
+    rng = np.random.default_rng(0)
+    T = np.stack([make_pose(R_BODY_CAM, [2.0 * i, 0.05 * np.sin(i), 1.5 + 0.01 * i]) for i in range(n)])
+    X = np.c_[rng.uniform(0, 2 * n + 20, 200), rng.uniform(-8, 8, 200), rng.uniform(0, 6, 200)]
+    kps, tracks = [[] for _ in range(n)], []
+    for j, x in enumerate(X):
+        tr = []
+        for i in range(n):
+            xc = np.linalg.inv(T[i]) @ np.r_[x, 1.0]
+            if xc[2] > 1:
+                tr.append((i, len(kps[i])))
+                kps[i].append(cam.K[:2, :2] @ (xc[:2] / xc[2]) + cam.K[:2, 2])
+        tracks.append(np.array(tr))
+    keep = [k for k, tr in enumerate(tracks) if len(tr) >= 2]
+    rec = tri.build_reconstruction([f"c{i}" for i in range(n)], [cam] * n, [1] * n, T,
+                                   [np.array(k).reshape(-1, 2) for k in kps], X[keep], [tracks[k] for k in keep])
+    return rec, T
+
+
+def test_restore_orientation_turns_only_about_the_anchor_line():
+    """Position priors cannot see a roll about a straight drive: restore_orientation undoes such a
+    roll about the anchors' line and leaves the anchors where they are (a turn about their centroid,
+    as before, moved them by centimetres)."""
+    from scipy.spatial.transform import Rotation
+    from icdc_ros.sfm import triangulate as tri
+    rec, T = _line_model()
+    A = T[:, :3, 3]
+    c = A.mean(0)
+    R = Rotation.from_rotvec(np.radians([3.0, 0.0, 0.0])).as_matrix()  # roll about the drive (x)
+    rec.transform(pycolmap.Sim3d(1.0, pycolmap.Rotation3d(R), c - R @ c))
+    angle = tri.restore_orientation(rec, T, A)
+    assert angle == pytest.approx(3.0, abs=0.05)
+    T2 = tri.poses_of(rec, len(T))
+    assert np.abs(T2[:, :3, 3] - A).max() < 0.01
+    np.testing.assert_allclose(T2[:, :3, :3], T[:, :3, :3], atol=2e-3)
+    # a pitch (observable by the priors) is left alone: only the twist about the line is undone
+    rec, T = _line_model()
+    Rp = Rotation.from_rotvec(np.radians([0.0, 1.0, 0.0])).as_matrix()
+    rec.transform(pycolmap.Sim3d(1.0, pycolmap.Rotation3d(Rp), c - Rp @ c))
+    assert tri.restore_orientation(rec, T, A) < 0.05
 
 
 def test_refine_map_refuses_overwrite_and_bad_bag(map_dir, place, tmp_path):

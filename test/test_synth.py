@@ -271,3 +271,31 @@ def test_cli_synth_makes_bags(tmp_path):
         assert bag_trajectory(b) == b.name and domain_labels(b)["place"] == "P1"
     assert domain_labels(bags[0])["extra_objects"] == ["barrier"]
     assert main(["synth", "--out", str(tmp_path / "s"), "--preset", "test"]) == 2  # exists: refused
+
+
+@pytest.mark.parametrize("shape, wrap", [((367, 523), False), ((50, 50), True), ((2003, 1501), False)])
+def test_mip_levels_keep_the_texture_in_place(shape, wrap):
+    """Every mip level shows the pattern at the same surface position as level 0 (the renderer blends
+    levels by view distance; a shifted level moved image features by up to ~0.5 px)."""
+    from icdc_ros.data.synth import textures as tx
+    rng = np.random.default_rng(0)
+    res = 0.03
+    img = tx._to_u8(0.5 + 0.4 * tx.value_noise(rng, shape, 12, 4))
+    b = tx.AtlasBuilder()
+    t = b.add(img, res, wrap)
+    atlas = b.build()
+    period = (shape[1] * res, shape[0] * res)
+    n, step = 96, 0.6 * res
+    import torch
+    for u0, v0 in ((0.1, 0.1), (0.55 * period[0], 0.45 * period[1]), (0.9 * period[0] - n * step, 0.9 * period[1] - n * step)):
+        uu, vv = np.meshgrid(u0 + np.arange(n) * step, v0 + np.arange(n)[::-1] * step)
+        u = torch.tensor(uu.ravel(), dtype=torch.float32)
+        v = torch.tensor(vv.ravel(), dtype=torch.float32)
+        tex = torch.full_like(u, t, dtype=torch.long)
+        base = atlas.sample(tex, u, v, torch.full_like(u, res)).reshape(n, n).numpy().astype(np.float64)
+        for lvl in (1, 2):
+            cur = atlas.sample(tex, u, v, torch.full_like(u, res * 2 ** lvl)).reshape(n, n).numpy().astype(np.float64)
+            ref = cv2.GaussianBlur(base, (0, 0), 0.5 * 2 ** lvl * res / step)
+            (dx, dy), _ = cv2.phaseCorrelate(ref, cv2.GaussianBlur(cur, (0, 0), 0.5))
+            shift_texels = np.hypot(dx, dy) * step / (res * 2 ** lvl)  # in texels of that level ≈ pixels
+            assert shift_texels < 0.08, (shape, wrap, (u0, v0), lvl, shift_texels)

@@ -8,16 +8,26 @@ features (``--extractor``, SIFT by default; R2D2 by name) → covisible pairs fr
 mutual-NN matching (``features.matching``) + a robust essential-matrix check → tracks →
 triangulation with the poses fixed → bundle adjustment (reprojection error, Cauchy loss).
 
-GNSS anchoring (``--anchors``; ``priors`` = pycolmap pose-prior BA with the anchors' GNSS positions as priors of σ = ``gnss_sigma_m`` and every pose free, the world roll restored from the initial orientations; measured in bench/NOTES_maps.md): ``fixed`` (default) holds the GNSS anchor frames constant: (1) BA with
-the anchor frames held fixed refines the VIO-placed frames in the GNSS world frame and cleans the
-tracks, (2) BA with every pose free (gauge held) gives the visually consistent shape, (3) one
-similarity transform fitted to all anchor positions puts it back into the world frame, so the
-anchors' independent GNSS noise could average out — that is ``aligned`` (priors through one global
-similarity); on our small synthetic places its visual shape was not rigid enough (1.7 % scale,
-10 cm anchor residuals), so ``fixed`` (stop after (1)) is the default. pycolmap's own pose-prior BA is position-only and its Sim3 pre-alignment fails on a
-straight drive (collinear anchors), hence this scheme. The paper matched with SuperPoint +
-SuperGlue and refined featuremetrically (PixSfM); neither is available offline, so this is SIFT (or
-R2D2) + reprojection-error BA.
+GNSS anchoring (``--anchors``, measured in bench/NOTES_maps.md):
+
+* ``priors``: every pose free; the GNSS anchors' positions are Gaussian priors of σ = ``gnss_sigma_m``
+  and the VIO-placed frames' importer positions weaker ones (``vio_sigma_m``; pycolmap's pose-prior
+  BA), the reprojection residuals weighed by ``keypoint_sigma_px``, so the anchors' independent GNSS
+  noise averages out through the visual shape. pycolmap's priors are position-only and its Sim3
+  pre-alignment is degenerate about the line of a straight drive's anchors (it rolled the model by
+  up to 8°), so after each BA the model is turned back about that line — the twist only
+  (``triangulate.restore_orientation``).
+* ``fixed`` holds the GNSS anchor frames constant and refines the VIO-placed frames and the points.
+* ``aligned``: free BA (gauge held), then one similarity fitted to all anchor positions.
+* ``auto`` (default): ``priors`` from 320 px image width on, else ``fixed``. Below that the visual
+  constraints are weaker than the GNSS and the VIO (at 200×100 the priors BA turned the cameras by
+  0.34° median against 0.17° with fixed anchors); from 400×200 on ``priors`` cuts the position error
+  (×0.60 on three 50-frame trajectories) where ``fixed`` adds to it (×1.1), because fixed anchors
+  keep their GNSS noise and pass it on. pycolmap's own Python BA has no rotation or relative-pose
+  (VIO) priors.
+
+The paper matched with SuperPoint + SuperGlue and refined featuremetrically (PixSfM); neither is
+available offline, so this is SIFT (or R2D2) + reprojection-error BA.
 
 Writes ``MAP_DIR/joint/`` and, with ``--pairs-too``, ``MAP_DIR/pairs/<A>__<B>/`` (each: ``model/``
 COLMAP binary model, ``poses.txt`` T_w_c, ``features.h5``, ``matches.h5`` (verified matches),
@@ -64,8 +74,11 @@ class MapConfig:
     max_angle_deg: float = 45.0
     min_inliers: int = 15
     threshold_px: float = 1.5
-    anchors: str = "fixed"  # 'fixed' | 'priors' | 'aligned' (see the module docstring)
+    anchors: str = "auto"  # 'auto' | 'priors' | 'fixed' | 'aligned' (see the module docstring)
     gnss_sigma_m: float = 0.03  # GNSS position noise per axis, for --anchors priors
+    vio_sigma_m: float | None = 0.03  # priors: the VIO-placed frames' importer positions, σ per axis (None: free)
+    keypoint_sigma_px: float = 0.3  # keypoint noise per axis (SIFT at the truth, synthetic): weighs reprojection vs priors
+    auto_priors_min_width: int = 320  # --anchors auto: priors from this image width on, else fixed
     upsample: float = 1.0  # images resized by this before extraction (SIFT on ≤ 256 px images: 2)
     seed: int = 0
 
@@ -128,6 +141,13 @@ def match_and_verify(pairs: list[tuple[str, str]], feats: dict, K: dict[str, np.
     return out, rejected
 
 
+def resolve_anchor_mode(cfg: MapConfig, cameras: list) -> str:
+    """``cfg.anchors`` with ``auto`` resolved by the narrowest camera (see the module docstring)."""
+    if cfg.anchors != "auto":
+        return cfg.anchors
+    return "priors" if min(c.width for c in cameras) >= cfg.auto_priors_min_width else "fixed"
+
+
 def build_map(fr: Frames, feats: dict, verified: dict, cfg: MapConfig) -> tuple[pycolmap.Reconstruction, np.ndarray, dict]:
     """Triangulate with the initial poses, then BA as ``cfg.anchors`` says. Returns (model, T_w_c, log)."""
     index = {n: i for i, n in enumerate(fr.names)}
@@ -140,21 +160,28 @@ def build_map(fr: Frames, feats: dict, verified: dict, cfg: MapConfig) -> tuple[
     log: dict = {"tracks": len(tracks), "stages": []}
     T = fr.T_init.copy()
     rec = None
-    priors = cfg.anchors == "priors" and len(anchors) >= 3
+    mode = resolve_anchor_mode(cfg, fr.cameras)
+    priors = mode == "priors" and len(anchors) >= 3
+    log["anchors"] = "priors" if priors else ("aligned" if mode == "aligned" else "fixed")
+    if cfg.vio_sigma_m is None:
+        prior_idx, prior_sigma = anchors, np.full(len(anchors), cfg.gnss_sigma_m)
+    else:
+        prior_idx = np.arange(len(fr.names))
+        prior_sigma = np.where(fr.is_anchor, cfg.gnss_sigma_m, cfg.vio_sigma_m)
     for thr in (4.0, 2.0):  # triangulate, BA, filter; again re-triangulated from the refined poses
         X, kept = tri.triangulate_tracks(tracks, kps, fr.cameras, T, max_reproj_px=thr)
         rec = tri.build_reconstruction(fr.names, fr.cameras, fr.camera_ids, T, kps, X, kept)
         extra = {}
-        if priors:  # every pose free, GNSS anchor positions as priors of σ = gnss_sigma_m
-            st = tri.bundle_adjust_priors(rec, anchors, fr.T_init[anchors, :3, 3], cfg.gnss_sigma_m)
-            extra["orientation_gauge_deg"] = tri.restore_orientation(rec, fr.T_init, fr.T_init[anchors, :3, 3].mean(0))
+        if priors:  # every pose free, GNSS anchor positions (and VIO-placed ones, weaker) as priors
+            st = tri.bundle_adjust_priors(rec, prior_idx, fr.T_init[prior_idx, :3, 3], prior_sigma / cfg.keypoint_sigma_px)
+            extra["orientation_gauge_deg"] = tri.restore_orientation(rec, fr.T_init, fr.T_init[anchors, :3, 3])
         else:
             st = tri.bundle_adjust(rec, anchors)
         removed = tri.filter_observations(rec, thr)
         T = tri.poses_of(rec, len(fr.names))
         log["stages"].append({"stage": f"anchors_{'priors' if priors else 'fixed'}_{thr:g}px", "points": rec.num_points3D(),
                               "removed_obs": removed, **extra, **asdict(st)})
-    if cfg.anchors == "aligned" and len(anchors) >= 3:
+    if mode == "aligned" and len(anchors) >= 3:
         fixed = pycolmap.Reconstruction(rec)
         st = tri.bundle_adjust(rec, fix_gauge=True)
         removed = tri.filter_observations(rec, 2.0)
@@ -196,10 +223,11 @@ def main(bags: list[Path], out: Path, pairs_too: bool = False, gnss_only: bool =
     cfg = cfg or MapConfig()
     out = Path(out)
     check_output_path(out, overwrite)
-    if cfg.anchors not in ("aligned", "fixed", "priors"):
-        raise InputError(f"--anchors must be fixed, priors or aligned, not {cfg.anchors!r}")
-    if not cfg.gnss_sigma_m > 0 or not cfg.upsample > 0:
-        raise InputError("--gnss-sigma-m and --upsample must be positive")
+    if cfg.anchors not in ("auto", "aligned", "fixed", "priors"):
+        raise InputError(f"--anchors must be auto, priors, fixed or aligned, not {cfg.anchors!r}")
+    if not (cfg.gnss_sigma_m > 0 and cfg.upsample > 0 and cfg.keypoint_sigma_px > 0
+            and (cfg.vio_sigma_m is None or cfg.vio_sigma_m > 0)):
+        raise InputError("--gnss-sigma-m, --vio-sigma-m, --keypoint-sigma-px and --upsample must be positive")
     t0 = time.perf_counter()
     trajs = [load_trajectory(b, anchors_only=gnss_only) for b in tqdm(bags, desc="read bags", unit="bag", leave=False)]
     if len({t.traj for t in trajs}) != len(trajs):
@@ -239,10 +267,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--k-inter", type=int, default=5, help="nearest frames of each other trajectory per frame")
     parser.add_argument("--max-distance-m", type=float, default=15.0, help="pair distance limit (camera centres)")
     parser.add_argument("--max-angle-deg", type=float, default=45.0, help="pair viewing-direction limit")
-    parser.add_argument("--anchors", default="fixed", choices=("fixed", "priors", "aligned"),
-                        help="GNSS anchors held fixed in BA, tied by position priors (pycolmap pose-prior BA), "
-                             "or free BA aligned onto them by one similarity")
+    parser.add_argument("--anchors", default="auto", choices=("auto", "priors", "fixed", "aligned"),
+                        help="GNSS anchors as position priors (pycolmap pose-prior BA), held fixed in BA, or free BA "
+                             "aligned onto them by one similarity; auto: priors from 320 px image width on, else fixed")
     parser.add_argument("--gnss-sigma-m", type=float, default=0.03, help="GNSS position σ per axis (--anchors priors)")
+    parser.add_argument("--vio-sigma-m", type=float, default=0.03,
+                        help="σ per axis of the VIO-placed frames' position priors (--anchors priors; 0: none)")
+    parser.add_argument("--keypoint-sigma-px", type=float, default=0.3,
+                        help="keypoint noise per axis, weighs the reprojection residuals against the priors")
     parser.add_argument("--upsample", type=float, default=1.0, help="resize images by this before extraction")
     parser.add_argument("--seed", type=int, default=0, help="seed of the robust estimators")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing MAP_DIR")
@@ -252,6 +284,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = MapConfig(extractor=args.extractor, weights=args.weights, max_keypoints=args.max_keypoints,
                     k_intra=args.k_intra, k_inter=args.k_inter, max_distance_m=args.max_distance_m,
                     max_angle_deg=args.max_angle_deg, anchors=args.anchors, gnss_sigma_m=args.gnss_sigma_m,
+                    vio_sigma_m=args.vio_sigma_m or None, keypoint_sigma_px=args.keypoint_sigma_px,
                     upsample=args.upsample, seed=args.seed)
     main(args.bags, args.out, args.pairs_too, args.gnss_only, cfg, args.overwrite)
     return 0

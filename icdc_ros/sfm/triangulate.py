@@ -185,31 +185,43 @@ def bundle_adjust(rec: pycolmap.Reconstruction, constant_images: Sequence[int] =
 
 
 def bundle_adjust_priors(rec: pycolmap.Reconstruction, prior_images: Sequence[int], positions: np.ndarray,
-                         sigma_m: float, loss: str = "cauchy", loss_scale_px: float = 1.0,
+                         sigma_m: float | Sequence[float], loss: str = "cauchy", loss_scale_px: float = 1.0,
                          max_iterations: int = 100) -> BAStats:
     """BA with every pose free and the camera centres of images ``prior_images`` (indices) tied to
-    ``positions`` (K×3, world, m) by Gaussian position priors of σ = ``sigma_m`` per axis
-    (pycolmap's pose-prior BA; reprojection residuals in px, unit weight). pycolmap first aligns the
-    model to the priors by a similarity (≈ identity when the model already lives in their frame)."""
-    priors = [pycolmap.PosePrior(position=np.asarray(x, np.float64), position_covariance=np.eye(3) * sigma_m ** 2,
+    ``positions`` (K×3, world, m) by Gaussian position priors of σ = ``sigma_m`` per axis (one for
+    all, or one per prior image) (pycolmap's pose-prior BA; reprojection residuals in px, unit
+    weight, so σ is in metres per pixel of keypoint noise). pycolmap first aligns the model to the
+    priors by a similarity (≈ identity when the model already lives in their frame)."""
+    sig = np.broadcast_to(np.asarray(sigma_m, np.float64), (len(prior_images),))
+    priors = [pycolmap.PosePrior(position=np.asarray(x, np.float64), position_covariance=np.eye(3) * s ** 2,
                                  coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN,
                                  corr_data_id=rec.image(int(i) + 1).data_id)
-              for i, x in zip(prior_images, positions)]
+              for i, x, s in zip(prior_images, positions, sig)]
     adjuster = pycolmap.create_pose_prior_bundle_adjuster(_ba_options(loss, loss_scale_px, max_iterations),
                                                           pycolmap.PosePriorBundleAdjustmentOptions(),
                                                           _ba_config(rec), priors, rec)
     return _solve(adjuster, rec)
 
 
-def restore_orientation(rec: pycolmap.Reconstruction, T_ref: np.ndarray, centre: np.ndarray) -> float:
-    """Rotate the whole model about ``centre`` (world, m) so that its mean camera orientation equals
-    that of ``T_ref`` (N×4×4 T_w_c of images 1…N): position priors leave the roll about a straight
-    drive unobservable. Returns the applied rotation (deg)."""
+def restore_orientation(rec: pycolmap.Reconstruction, T_ref: np.ndarray, anchor_positions: np.ndarray) -> float:
+    """Undo the roll that position priors cannot see: with (near-)collinear anchors, as on a straight
+    drive, the model may rotate freely about the anchors' line. Rotate it about that line (its
+    principal direction through the anchors' centroid) by the twist of the mean orientation
+    difference to ``T_ref`` (N×4×4 T_w_c of images 1…N) about the line's direction — only that
+    component: the others are observed through the priors, and rotating about the centroid would
+    move the anchors off them (a 0.5° turn is 20 cm at 25 m). Returns the applied angle (deg)."""
+    A = np.asarray(anchor_positions, np.float64)
+    c = A.mean(0)
+    axis = np.linalg.svd(A - c)[2][0] if len(A) >= 2 else np.array([1.0, 0.0, 0.0])
     T = poses_of(rec, len(T_ref))
-    dR = Rotation.from_matrix(np.einsum("nij,nkj->nik", T_ref[:, :3, :3], T[:, :3, :3])).mean().as_matrix()
-    c = np.asarray(centre, np.float64)
-    rec.transform(pycolmap.Sim3d(1.0, pycolmap.Rotation3d(dR), c - dR @ c))
-    return float(np.degrees(Rotation.from_matrix(dR).magnitude()))
+    dR = Rotation.from_matrix(np.einsum("nij,nkj->nik", T_ref[:, :3, :3], T[:, :3, :3])).mean()
+    q = dR.as_quat()  # x, y, z, w: twist about ``axis`` = the quaternion's projection onto it
+    twist = np.r_[axis * (q[:3] @ axis), q[3]]
+    if np.linalg.norm(twist) < 1e-12:
+        return 0.0
+    R = Rotation.from_quat(twist / np.linalg.norm(twist)).as_matrix()
+    rec.transform(pycolmap.Sim3d(1.0, pycolmap.Rotation3d(R), c - R @ c))
+    return float(np.degrees(Rotation.from_matrix(R).magnitude()))
 
 
 def filter_observations(rec: pycolmap.Reconstruction, max_reproj_px: float) -> int:

@@ -255,8 +255,11 @@ def uniform(value: float, rng: np.random.Generator, size: int = 32, noise: float
 class TextureAtlas:
     """All textures of a scene with their mip pyramids in one flat uint8 tensor.
 
-    ``offset/width/height`` are (n_tex, MIP_LEVELS) int64; ``res_m`` (n_tex,) metres per texel at
-    level 0; ``wrap`` (n_tex,) bool: tile (True) or clamp at the border (False)."""
+    ``offset/width/height`` are (n_tex, MIP_LEVELS) int64; ``res_m`` (n_tex, 2) metres per texel
+    along u and v at level 0; ``wrap`` (n_tex,) bool: tile (True) or clamp at the border (False).
+    Level 0 sizes are multiples of 2^(MIP_LEVELS − 1), so every level is an exact 2×2 box average of
+    the one below, anchored at u = 0 (left column) and v = 0 (bottom row) like the sampler: texel
+    (i, j) of level k covers the same surface square at every level (see ``AtlasBuilder.build``)."""
     data: torch.Tensor
     offset: torch.Tensor
     width: torch.Tensor
@@ -269,9 +272,9 @@ class TextureAtlas:
 
     def _bilinear(self, tex: torch.Tensor, lvl: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         w, h = self.width[tex, lvl], self.height[tex, lvl]
-        res = self.res_m[tex] * torch.pow(2.0, lvl.to(u.dtype))
-        x = u / res - 0.5
-        y = h.to(u.dtype) - 0.5 - v / res  # row 0 is the top (highest v)
+        res = self.res_m[tex] * torch.pow(2.0, lvl.to(u.dtype))[:, None]
+        x = u / res[:, 0] - 0.5
+        y = h.to(u.dtype) - 0.5 - v / res[:, 1]  # row 0 is the top (highest v)
         x0, y0 = torch.floor(x), torch.floor(y)
         fx, fy = x - x0, y - y0
         x0, y0 = x0.long(), y0.long()
@@ -287,7 +290,7 @@ class TextureAtlas:
     def sample(self, tex: torch.Tensor, u: torch.Tensor, v: torch.Tensor, footprint_m: torch.Tensor) -> torch.Tensor:
         """Trilinear (mip-mapped) texture values in [0, 1] at surface coords (u, v) in metres;
         ``footprint_m`` is the size of the pixel's footprint on the surface (selects the mip level)."""
-        lvl = torch.log2((footprint_m / self.res_m[tex]).clamp(min=1e-6)).clamp(0, MIP_LEVELS - 1)
+        lvl = torch.log2((footprint_m / self.res_m[tex].prod(1).sqrt()).clamp(min=1e-6)).clamp(0, MIP_LEVELS - 1)
         l0 = torch.floor(lvl).long().clamp(max=MIP_LEVELS - 2)
         f = lvl - l0.to(lvl.dtype)
         a = self._bilinear(tex, l0, u, v)
@@ -311,19 +314,34 @@ class AtlasBuilder:
         return len(self.images) - 1
 
     def build(self) -> TextureAtlas:
-        chunks, offs, ws, hs, pos = [], [], [], [], 0
-        for img in self.images:
+        """Mip pyramids, level by level an exact 2×2 box average. So that a texel keeps its surface
+        square at every level, level 0 is first brought to a multiple of 2^(MIP_LEVELS − 1) texels:
+        a clamped texture is padded by its edge texels on the right and at the top (the sampler
+        anchors u at the left and v at the bottom, and clamping reads the same edge values); a tiled
+        one is resampled over its period (its texel size per axis follows). A plain halving of odd
+        sizes would shift and stretch coarse levels by up to a texel, a view-distance-dependent
+        offset of up to ~0.5 px in the rendered images that biases every geometric measurement."""
+        block = 2 ** (MIP_LEVELS - 1)
+        chunks, offs, ws, hs, res, pos = [], [], [], [], [], 0
+        for img, res_m, wrap in zip(self.images, self.res, self.wraps):
+            h, w = img.shape
+            H, W = -(-h // block) * block, -(-w // block) * block
+            if wrap and (H, W) != (h, w):
+                tiled = np.tile(img.astype(np.float32), (3, 3))
+                big = cv2.resize(tiled, (3 * W, 3 * H), interpolation=cv2.INTER_CUBIC)
+                level = _to_u8(big[H:2 * H, W:2 * W] / 255.0)
+            else:
+                level = cv2.copyMakeBorder(img, H - h, 0, 0, W - w, cv2.BORDER_REPLICATE)
+            res.append((res_m * w / W, res_m * h / H) if wrap else (res_m, res_m))
             o, w_, h_ = [], [], []
-            level = img
-            for _ in range(MIP_LEVELS):
+            for k in range(MIP_LEVELS):
+                if k:
+                    level = cv2.resize(level, (level.shape[1] // 2, level.shape[0] // 2), interpolation=cv2.INTER_AREA)
                 o.append(pos)
                 w_.append(level.shape[1])
                 h_.append(level.shape[0])
                 chunks.append(level.reshape(-1))
                 pos += level.size
-                nh, nw = max(1, level.shape[0] // 2), max(1, level.shape[1] // 2)
-                level = cv2.resize(level, (nw, nh), interpolation=cv2.INTER_AREA) if level.size > 1 else level
-                # a mip level keeps the physical size: texel size doubles only if the image halved
             offs.append(o), ws.append(w_), hs.append(h_)
         return TextureAtlas(torch.from_numpy(np.concatenate(chunks)), torch.tensor(offs), torch.tensor(ws),
-                            torch.tensor(hs), torch.tensor(self.res, dtype=torch.float32), torch.tensor(self.wraps))
+                            torch.tensor(hs), torch.tensor(res, dtype=torch.float32), torch.tensor(self.wraps))

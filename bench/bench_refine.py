@@ -1,0 +1,89 @@
+"""Map refinement against the truth (issue 3): every ``--anchors`` mode on the same features and
+matches, on synthetic places of three sizes and resolutions, and on the committed sample's P1.
+
+Run: TQDM_DISABLE=1 .venv/bin/python bench/bench_refine.py [--skip-sample] [--upsample 1]
+Writes bench/RESULTS_refine.md (median / p90 over all frames of the place, and the wall time of each
+``build_map``; extraction and matching are shared and timed once per place).
+"""
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from icdc_ros.data.synth import generate
+from icdc_ros.data.synth.domains import PlaceSpec, Preset, TrajectorySpec
+from icdc_ros.geometry.pairs import nearest_pairs
+from icdc_ros.sfm.frames import load_trajectory
+from icdc_ros.sfm.refine import Frames, MapConfig, build_map, extract_all, match_and_verify, resolve_anchor_mode
+from icdc_ros.sfm.report import pose_errors
+from icdc_ros.utils import cpu_model
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+MODES = ("fixed", "priors", "aligned")
+
+
+def synthetic_place(out: Path, n_traj: int, frames: int, width: int, height: int) -> list[Path]:
+    domains = ("sunny", "overcast", "dusk")[:n_traj]
+    p = Preset("bench", width, height, frames, 2.0 * frames, rate_hz=5.0, stereo=False,
+               places=(PlaceSpec("P1", "straight", tuple(TrajectorySpec(d) for d in domains)),))
+    return sorted((generate(out, p, seed=0, supersample=1) / "bags" / "P1").iterdir())
+
+
+def evaluate(label: str, bags: list[Path], cfg: MapConfig) -> list[str]:
+    trajs = [load_trajectory(b) for b in bags]
+    fr = Frames.of(trajs)
+    t0 = time.perf_counter()
+    feats = extract_all(trajs, cfg)
+    K = {n: t.camera.K for t in trajs for n in t.names}
+    pairs = nearest_pairs([t.frameset() for t in trajs], cfg.k_intra, cfg.k_inter, cfg.max_distance_m, cfg.max_angle_deg)
+    ver, _ = match_and_verify(pairs, feats, K, cfg)
+    t_match = time.perf_counter() - t0
+    p0, r0 = pose_errors(fr.T_init, fr.T_gt)
+    cam = trajs[0].camera
+    rows = [f"| {label} ({len(trajs)} × {len(trajs[0])}, {cam.width}×{cam.height}, {int(fr.is_anchor.sum())} anchors; "
+            f"{len(ver)}/{len(pairs)} pairs verified, extract + match {t_match:.0f} s) | before (importer) | "
+            f"{np.median(p0):.3f} / {np.percentile(p0, 90):.3f} | — | {np.median(r0):.3f} / {np.percentile(r0, 90):.3f} | |"]
+    auto = resolve_anchor_mode(cfg, [t.camera for t in trajs])
+    for mode in MODES:
+        t0 = time.perf_counter()
+        _, T, log = build_map(fr, feats, ver, replace(cfg, anchors=mode))
+        dt = time.perf_counter() - t0
+        p, r = pose_errors(T, fr.T_gt)
+        name = mode + (" (= auto)" if mode == auto else "") + (f", fell back to {log['fallback']}" if log.get("fallback") else "")
+        rows.append(f"| | {name} | {np.median(p):.3f} / {np.percentile(p, 90):.3f} | ×{np.median(p) / np.median(p0):.2f} | "
+                    f"{np.median(r):.3f} / {np.percentile(r, 90):.3f} | {dt:.0f} s |")
+        print(rows[-1], flush=True)
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--skip-sample", action="store_true", help="leave out the committed sample's P1")
+    ap.add_argument("--upsample", type=float, default=1.0, help="MapConfig.upsample (SIFT on resized images)")
+    args = ap.parse_args()
+    cfg = MapConfig(upsample=args.upsample)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for label, shape in (("test place", (2, 12, 192, 96)), ("400 px place", (3, 24, 400, 200)),
+                             ("400 px place, longer", (3, 50, 400, 200))):
+            rows += evaluate(label, synthetic_place(Path(tmp) / label.replace(" ", "_"), *shape), cfg)
+    if not args.skip_sample and (ROOT / "bags" / "P1").is_dir():
+        rows += evaluate("committed sample P1", sorted(p for p in (ROOT / "bags" / "P1").iterdir() if p.is_dir()), cfg)
+    text = "\n".join([
+        "# Map refinement vs the truth (bench/bench_refine.py)", "",
+        f"Machine: {cpu_model()}. SIFT ×{args.upsample:g}, default MapConfig otherwise (GNSS σ 3 cm, VIO-placed "
+        "priors σ 3 cm, keypoint σ 0.3 px); every mode on the same features and matches of its place.", "",
+        "| place | mode | position m median / p90 | median ratio | rotation ° median / p90 | BA time |",
+        "|---|---|---|---|---|---|", *rows, ""])
+    (HERE / "RESULTS_refine.md").write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
