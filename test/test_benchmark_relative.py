@@ -20,8 +20,14 @@ def place(tmp_path_factory):
 def test_relative_benchmark_truth_poses(place, tmp_path):
     out = tmp_path / "run"
     assert cli(["benchmark", "relative", "--bags", *map(str, place), "--poses", "truth", "--ratio", "0.9",
-                "--out", str(out)]) == 0
+                "--out", str(out), "--workers", "2"]) == 0
     res = json.loads((out / "results.json").read_text())
+    # the pairs run on two threads, each with its serial-order seed: one thread gives the same numbers
+    assert cli(["benchmark", "relative", "--bags", *map(str, place), "--poses", "truth", "--ratio", "0.9",
+                "--out", str(tmp_path / "serial"), "--workers", "1"]) == 0
+    serial = json.loads((tmp_path / "serial" / "results.json").read_text())
+    assert [(p["name0"], p["name1"], p["inliers"], p["error_deg"]) for p in serial["pairs"]] == \
+        [(p["name0"], p["name1"], p["inliers"], p["error_deg"]) for p in res["pairs"]]
     kinds = {(r["reference"], r["query"]): r for r in res["trajectory_pairs"]}
     assert len(kinds) == 4 and sum(r["intra"] for r in kinds.values()) == 2
     assert res["table2"]["intra"]["median_deg"] < 10  # same domain: easy

@@ -15,6 +15,8 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -95,7 +97,7 @@ def main(bags: list[Path], poses: str, out: Path, extractor: str = DEFAULT_EXTRA
          max_keypoints: int = 2048, estimator: str = "poselib", threshold_px: float = 1.0, ratio: float | None = None,
          seed: int = 0, ref_spacing_m: float = 10.0, query_spacing_m: float = 2.0, max_distance_m: float = 8.0,
          max_angle_deg: float = 45.0, overwrite: bool = False, extractor_options: dict | str | None = None,
-         ex: Extractor | None = None) -> dict:
+         ex: Extractor | None = None, workers: int = 0) -> dict:
     out = Path(out)
     check_output_path(out, overwrite)
     if estimator not in ESTIMATORS:
@@ -112,7 +114,7 @@ def main(bags: list[Path], poses: str, out: Path, extractor: str = DEFAULT_EXTRA
         return cache[name]
 
     errors: dict[tuple[str, str], list[float]] = {}
-    per_pair, empty = [], []
+    jobs, empty = [], []
     rng = np.random.default_rng(seed)
     for ref, query in itertools.product(trajs, trajs):
         pairs = benchmark_pairs(ref.frameset(), query.frameset(), ref_spacing_m, query_spacing_m,
@@ -120,15 +122,24 @@ def main(bags: list[Path], poses: str, out: Path, extractor: str = DEFAULT_EXTRA
         errors[(ref.traj, query.traj)] = []
         if not pairs:
             empty.append({"reference": ref.traj, "query": query.traj, "reason": "no keyframes in range"})
-            continue
-        for a, b in tqdm(pairs, desc=f"{ref.traj}→{query.traj}", unit="pair", leave=False):
-            (ta, ia), (tb, ib) = by_name[a], by_name[b]
-            T_gt = relative_pose(ta.T_w_c[ia], tb.T_w_c[ib])  # reference camera → query camera
-            r = evaluate_pair(feats(a), feats(b), ta.camera.K, tb.camera.K, T_gt, estimator, threshold_px,
-                              int(rng.integers(2**31)), ratio,
-                              ((ta.camera.width, ta.camera.height), (tb.camera.width, tb.camera.height)))
-            errors[(ref.traj, query.traj)].append(r["error_deg"])
-            per_pair.append({"reference": ref.traj, "query": query.traj, "name0": a, "name1": b, **r})
+        jobs += [(ref.traj, query.traj, a, b, int(rng.integers(2**31))) for a, b in pairs]
+    for name in tqdm(dict.fromkeys(n for job in jobs for n in job[2:4]), desc="extract", unit="img", leave=False):
+        feats(name)  # torch first, on all its threads; then the estimator threads
+
+    def run(job: tuple) -> dict:
+        ref, query, a, b, pair_seed = job
+        (ta, ia), (tb, ib) = by_name[a], by_name[b]
+        T_gt = relative_pose(ta.T_w_c[ia], tb.T_w_c[ib])  # reference camera → query camera
+        r = evaluate_pair(cache[a], cache[b], ta.camera.K, tb.camera.K, T_gt, estimator, threshold_px, pair_seed,
+                          ratio, ((ta.camera.width, ta.camera.height), (tb.camera.width, tb.camera.height)))
+        return {"reference": ref, "query": query, "name0": a, "name1": b, **r}
+
+    # poselib and the matcher's BLAS release the GIL: pairs run on ``workers`` threads (1.7× on 2 cores),
+    # each with the seed it had in the serial order, so the results do not depend on the thread count
+    with ThreadPoolExecutor(max(1, workers or (os.cpu_count() or 1))) as pool:
+        per_pair = list(tqdm(pool.map(run, jobs), total=len(jobs), desc="pairs", unit="pair", leave=False))
+    for r in per_pair:
+        errors[(r["reference"], r["query"])].append(r["error_deg"])
     agg = aggregate_relative(errors)
     method = f"{extractor}+MNN+{estimator}"
     results = {"method": method, "config": {"bags": [str(b) for b in bags], "poses": str(poses), "extractor": extractor,
@@ -165,6 +176,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threshold-px", type=float, default=1.0, help="epipolar inlier threshold (px)")
     p.add_argument("--ratio", type=float, default=None, help="ratio test for the matcher (default off)")
     p.add_argument("--seed", type=int, default=0, help="seed of the robust estimator")
+    p.add_argument("--workers", type=int, default=0, help="threads estimating pairs (0: one per core)")
     p.add_argument("--out", type=Path, required=True, help="run directory")
     p.add_argument("--overwrite", action="store_true")
 
@@ -172,5 +184,5 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     main(args.bags, args.poses, args.out, args.extractor, args.weights, args.max_keypoints, args.estimator,
          args.threshold_px, args.ratio, args.seed, overwrite=args.overwrite,
-         extractor_options=args.extractor_options)
+         extractor_options=args.extractor_options, workers=args.workers)
     return 0
