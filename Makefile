@@ -24,7 +24,7 @@ demo: $(STAMP)
 	$(PY) launch_scripts/main_job.py --bags bags --runs runs $(ARGS)
 
 test: $(STAMP)
-	$(PY) -m pytest -q --timeout=600 test
+	$(PY) -m pytest -q --timeout=600 --durations=15 test
 
 # Regenerate the committed sample in bags/ (see README): the bags, then the NeRF blocks of the
 # training places P1, P2 (`sample-nerf`, ~30 min on 2 CPU cores; blocks a loaded CPU starved are retried).

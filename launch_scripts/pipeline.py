@@ -438,7 +438,7 @@ def _spin_graph(trajs: dict[str, Path], query_bag: Path, map_bags: list[Path], n
             map_dir=str(tmp / "localization" / "map"), map_bags=[str(b) for b in map_bags], trajectory=QUERY_NS,
             extractor="r2d2", weights=str(weights), extractor_options=json.dumps(cfg.r2d2_options),
             max_keypoints=int(cfg.max_keypoints), k=int(cfg.k), min_inliers=int(cfg.min_inliers),
-            every=int(cfg.query_every), qos_depth=30))
+            every=int(cfg.query_every), qos_depth=30, swap_in_executor=True))
         rec = Recorder()
         player = BagPlayerNode(node_name="train_player", parameter_overrides=params(
             bags=[str(b) for b in trajs.values()], rate=0.0, topics=TRAIN_TOPICS, poses_file=str(tmp / "poses_train.txt"),

@@ -189,6 +189,12 @@ def test_bad_input_is_reported_not_fatal(ros, sift_map, tmp_path):
     assert not res.ok and "no features" in res.reason
     ex.shutdown()
     node.destroy_node()
+    # swap_in_executor: the load happens inside the callback, so its outcome is known when it returns
+    node = LocalizerNode(parameter_overrides=[Parameter("map_dir", value=str(sift_map)), Parameter("trajectory", value=TRAJ),
+                                              Parameter("swap_in_executor", value=True)])
+    node._on_checkpoint(String(data=json.dumps({"path": str(tmp_path / "nope.pt"), "step": 4})))
+    assert not node.busy and [c["ok"] for c in node.checkpoints] == [False] and node.network == "sift"
+    node.destroy_node()
 
 
 def test_parameter_file_declares_every_parameter(ros):

@@ -233,3 +233,19 @@ def test_export_transforms(trained, tmp_path):
     T = np.array(doc["frames"][0]["transform_matrix"])
     assert np.allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-6)
     assert (tmp_path / "ns" / doc["frames"][0]["file_path"]).is_file()
+
+
+def test_steps_budget_trains_exactly_that_many_steps(trained, tmp_path):
+    """``--steps N`` replaces the wall-clock budget: every run takes N steps whatever the load, and the
+    provenance says which budget made the blocks (a steps-trained block is stale for a minutes run)."""
+    from icdc_ros.nerf import train as T
+
+    root, mans_minutes = trained
+    cfg = NerfConfig.from_dict({**TINY.to_dict(), "runs": 1, "max_tries": 1, "keypoint_error_threshold_m": 1e3})
+    mans = T.train([BAG], root / "map", tmp_path / "s", cfg, 60.0, shard=(0, 2), steps=7)
+    assert mans and all(m["status"] == "trained" for m in mans)
+    for m in mans:
+        assert m["steps_per_run"] == 7 and m["minutes_per_run"] is None
+        assert [r["steps"] for r in m["runs"]] == [7] and m["steps"] == 7
+    assert T.provenance_of(cfg, "b", "m", 0, 60.0, 7) != T.provenance_of(cfg, "b", "m", 0, 60.0)
+    assert T.provenance_of(cfg, "b", "m", 0, 60.0) == T.provenance_of(cfg, "b", "m", 0, 60.0, 0)

@@ -162,8 +162,10 @@ def make_optimizer(field: NerfField, cfg: NerfConfig) -> torch.optim.Optimizer:
 
 
 def train_run(cfg: NerfConfig, fr: Frames, idx: list[int], kps, tf: SceneTransform, budget_s: float, seed: int,
-              ckpt: "Checkpointer", state: dict | None, desc: str) -> dict:
-    """Train one run for ``budget_s`` seconds of training time; returns its weights and keypoint error."""
+              ckpt: "Checkpointer", state: dict | None, desc: str, max_steps: int = 0) -> dict:
+    """Train one run for ``budget_s`` seconds of training time, or for exactly ``max_steps`` steps when
+    that is > 0 (a budget that does not depend on the machine's load); returns its weights and
+    keypoint error."""
     dev = device()
     torch.manual_seed(seed)
     channels = 1 if fr.images[idx[0]].ndim == 2 else fr.images[idx[0]].shape[2]
@@ -180,12 +182,14 @@ def train_run(cfg: NerfConfig, fr: Frames, idx: list[int], kps, tf: SceneTransfo
     px = pixel_rays(fr, idx, tf, dev)
     kr = keypoint_rays(fr, kps, tf, dev)
     gen = torch.Generator(device=dev).manual_seed(seed + step)
-    bar = tqdm(total=int(budget_s), initial=int(elapsed), unit="s", desc=desc, leave=False)
+    by_steps = max_steps > 0
+    bar = tqdm(total=max_steps if by_steps else int(budget_s), initial=step if by_steps else int(elapsed),
+               unit="step" if by_steps else "s", desc=desc, leave=False)
     last_ckpt = time.monotonic()
-    while elapsed < budget_s:
+    while (step < max_steps) if by_steps else (elapsed < budget_s):
         t0 = time.perf_counter()
         for group in opt.param_groups:
-            group["lr"] = cfg.lr * 0.1 ** (elapsed / budget_s)
+            group["lr"] = cfg.lr * 0.1 ** ((step / max_steps) if by_steps else (elapsed / budget_s))
         pi = torch.randint(0, len(px.o), (cfg.rays_per_step,), generator=gen, device=dev)
         ki = torch.randint(0, len(kr.o), (cfg.depth_rays_per_step,), generator=gen, device=dev)
         o = torch.cat([px.o[pi], kr.o[ki]])
@@ -213,7 +217,7 @@ def train_run(cfg: NerfConfig, fr: Frames, idx: list[int], kps, tf: SceneTransfo
                                 f"the map's (density piled up at the camera)")
         dt = time.perf_counter() - t0
         elapsed += dt
-        bar.update(int(elapsed) - bar.n)
+        bar.update((step if by_steps else int(elapsed)) - bar.n)
         if step % 10 == 0:
             bar.set_postfix(step=step, psnr=f"{-10 * math.log10(max(l_rgb.item(), 1e-10)):.1f}", l1=f"{l1.item():.3f}")
         if time.monotonic() - last_ckpt > cfg.checkpoint_every_s:
@@ -258,7 +262,7 @@ class Checkpointer:
 
 
 def train_block(cfg: NerfConfig, fr: Frames, blk: Block, held_out: set[int], minutes: float, out_dir: Path,
-                provenance: str, base: dict) -> dict:
+                provenance: str, base: dict, max_steps: int = 0) -> dict:
     """Train (or abandon) one block; writes block_<k>.pt and block_<k>.json; returns the manifest."""
     idx = [i for i in blk_frames(fr, blk.training) if i not in held_out]
     man = dict(base, format=mf.FORMAT, block=blk.to_dict(), name=blk.name, provenance=provenance,
@@ -266,7 +270,7 @@ def train_block(cfg: NerfConfig, fr: Frames, blk: Block, held_out: set[int], min
                frames=[fr.names[i] for i in idx],
                designated=[fr.names[i] for i in blk_frames(fr, blk.designated)],
                held_out=[fr.names[i] for i in blk_frames(fr, blk.training) if i in held_out],
-               minutes_per_run=minutes)
+               minutes_per_run=None if max_steps else minutes, steps_per_run=max_steps or None)
     kps = keypoint_depths(fr, idx, cfg)
     n_pts = int(sum(len(z) for _, _, z in kps))
 
@@ -307,7 +311,7 @@ def train_block(cfg: NerfConfig, fr: Frames, blk: Block, held_out: set[int], min
                 ckpt.data["position"] = [tr, r]
                 try:
                     res = train_run(cfg, fr, idx, kps, tf, minutes * 60, cfg.seed + k, ckpt, state,
-                                    f"{fr.traj}/{blk.name} try {tr} run {r}")
+                                    f"{fr.traj}/{blk.name} try {tr} run {r}", max_steps)
                     res["failure"] = ""
                 except RunFailed as exc:
                     logger.warning("%s/%s try %d run %d failed: %s", fr.traj, blk.name, tr, r, exc)
@@ -369,13 +373,16 @@ def parse_shard(text: str | None) -> tuple[int, int]:
     return i, n
 
 
-def provenance_of(cfg: NerfConfig, bag_hash: str, map_hash: str, holdout_every: int, minutes: float) -> str:
+def provenance_of(cfg: NerfConfig, bag_hash: str, map_hash: str, holdout_every: int, minutes: float,
+                  steps: int = 0) -> str:
+    budget = {"steps": steps} if steps else {"minutes": minutes}  # a minutes budget hashes as it always did
     return sha256_json({"config": cfg.to_dict(), "bag": bag_hash, "map": map_hash, "holdout_every": holdout_every,
-                        "minutes": minutes})[:16]
+                        **budget})[:16]
 
 
 def train(bags: list[Path], map_dir: Path, out: Path, cfg: NerfConfig, minutes: float, holdout_every: int = 0,
-          shard: tuple[int, int] = (0, 1), overwrite: bool = False, retry_abandoned: bool = False) -> list[dict]:
+          shard: tuple[int, int] = (0, 1), overwrite: bool = False, retry_abandoned: bool = False,
+          steps: int = 0) -> list[dict]:
     """Train every block of every bag's trajectory that belongs to ``shard``; returns their manifests.
     Blocks already trained (or abandoned, unless ``retry_abandoned``) from the same inputs are kept."""
     model = find_model(map_dir)
@@ -384,7 +391,7 @@ def train(bags: list[Path], map_dir: Path, out: Path, cfg: NerfConfig, minutes: 
     jobs = []
     for bag in bags:
         fr = load_frames(Path(bag), obs)
-        prov = provenance_of(cfg, bag_digest(bag), map_hash, holdout_every, minutes)
+        prov = provenance_of(cfg, bag_digest(bag), map_hash, holdout_every, minutes, steps)
         blocks, held = partition(fr, cfg, holdout_every)
         tdir = mf.traj_dir(out, fr.traj)
         part_path = tdir / "blocks.json"
@@ -419,7 +426,7 @@ def train(bags: list[Path], map_dir: Path, out: Path, cfg: NerfConfig, minutes: 
                 logger.info("%s/%s already %s; skipped", fr.traj, b.name, old["status"])
                 manifests.append(old)
                 continue
-        manifests.append(train_block(cfg, fr, b, held, minutes, tdir, prov, {"traj": fr.traj, "bag": bag}))
+        manifests.append(train_block(cfg, fr, b, held, minutes, tdir, prov, {"traj": fr.traj, "bag": bag}, steps))
     return manifests
 
 
@@ -428,6 +435,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--map", required=True, type=Path, metavar="MAP_DIR", help="map (MAP_DIR/joint COLMAP model)")
     parser.add_argument("--out", required=True, type=Path, metavar="NERF_DIR")
     parser.add_argument("--minutes", type=float, default=3.0, help="training budget per block run (minutes)")
+    parser.add_argument("--steps", type=int, default=0,
+                        help="training budget per block run in steps instead (> 0: replaces --minutes; the same "
+                             "NeRFs whatever the machine's load)")
     parser.add_argument("--holdout-every", type=int, default=0, metavar="N",
                         help="hold every N-th frame out of training (listed in the manifest); 0 = none")
     parser.add_argument("--shard", metavar="i/N", help="train only blocks j with j mod N = i")
@@ -444,12 +454,12 @@ def load_config(path: Path | None) -> NerfConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.minutes <= 0:
-        raise InputError("--minutes must be > 0")
+    if args.minutes <= 0 or args.steps < 0:
+        raise InputError("--minutes must be > 0 and --steps >= 0")
     if args.holdout_every < 0 or args.holdout_every == 1:
         raise InputError("--holdout-every must be 0 (none) or >= 2")
     mans = train(args.bags, args.map, args.out, load_config(args.config), args.minutes, args.holdout_every,
-                 parse_shard(args.shard), args.overwrite, args.retry_abandoned)
+                 parse_shard(args.shard), args.overwrite, args.retry_abandoned, args.steps)
     for m in mans:
         logger.info("%s/%s: %s %s", m["traj"], m["name"], m["status"], m.get("reason") or
                     f"keypoint depth error {m.get('keypoint_error_m', float('nan')):.3f} m")

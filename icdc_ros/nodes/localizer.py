@@ -57,6 +57,8 @@ PARAMS = {
     "checkpoint_topic": Param("/extractor/checkpoint", "checkpoint announcements (latched String JSON {path, step, sha256})"),
     "follow_checkpoints": Param(True, "re-describe the map and switch networks on a new checkpoint"),
     "swap_period_s": Param(0.05, "how often the executor checks for a re-described map to swap in"),
+    "swap_in_executor": Param(False, "load + re-describe in the executor thread, blocking it (composed CPU graphs: "
+                                     "a worker thread next to a spinning executor took 3–10× longer)"),
     "qos_depth": Param(30, "keep-last depth of the image subscriptions"),
     "every": Param(1, "localize every N-th frame received per network (the count restarts at each network switch)"),
     "executor": Param("events", "executor main() spins the node in: events | single"),
@@ -162,6 +164,10 @@ class LocalizerNode(Node):
 
     def _start_worker(self, info: dict) -> None:
         base = self.loc
+        if self.p["swap_in_executor"]:
+            self._load_checkpoint(base, info)
+            self._swap()
+            return
         self._worker = threading.Thread(target=self._load_checkpoint, args=(base, info), daemon=True,
                                         name="localizer-checkpoint")
         self._worker.start()
@@ -195,8 +201,9 @@ class LocalizerNode(Node):
         if ready is None:
             return
         new, info = ready
-        self._worker.join()
-        self._worker = None
+        if self._worker is not None:
+            self._worker.join()
+            self._worker = None
         if new is not None:
             old, self.loc = self.network, new
             self._done.clear()  # a replayed frame is localized again with the new network
