@@ -21,6 +21,7 @@ localizer:
     checkpoint_topic: "/extractor/checkpoint"
     follow_checkpoints: true
     swap_period_s: 0.05
+    swap_in_executor: false             # true: re-describe in the executor thread (composed CPU graphs)
     qos_depth: 30
     every: 1                            # localize every N-th frame per network
     executor: "events"
