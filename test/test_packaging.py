@@ -104,13 +104,18 @@ def test_pip_console_scripts_and_module_entry():
     assert out.returncode == 0 and "import-4seasons" in out.stdout
 
 
-def test_every_registered_verb_has_help():
-    """DESIGN §10: each available verb documents its arguments with --help."""
-    from icdc_ros.cli import available_verbs
+def test_every_registered_verb_has_help(capsys):
+    """DESIGN §10: each available verb documents its arguments with --help (in-process; one verb also
+    through ``python -m icdc_ros``, the entry point a user runs)."""
+    from icdc_ros.cli import available_verbs, main as cli
 
     verbs = available_verbs()
     assert {"synth", "import-4seasons", "play", "extract"} <= set(verbs)
     for verb in verbs:
-        out = subprocess.run([sys.executable, "-m", "icdc_ros", verb, "--help"], capture_output=True, text=True,
-                             timeout=120)
-        assert out.returncode == 0 and "usage: icdc" in out.stdout, (verb, out.stderr)
+        with pytest.raises(SystemExit) as exc:
+            cli([verb, "--help"])
+        out = capsys.readouterr().out
+        assert exc.value.code == 0 and "usage: icdc" in out and "--" in out, verb
+    out = subprocess.run([sys.executable, "-m", "icdc_ros", "synth", "--help"], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0 and "usage: icdc" in out.stdout, out.stderr
