@@ -225,7 +225,7 @@ class Trainer:
         out = []
         for k, i in enumerate(indices[: self.cfg.val_pairs]):
             sample = self.dataset.load(i)
-            for t in range(5):
+            for t in range(20):  # a held-out pair with few correspondences needs a lucky crop (tiny images)
                 pair = sample and augment_pair(sample, self.aug, np.random.default_rng([self.cfg.seed, 7919, k, t]))
                 if pair is not None:
                     out.append(pair)
