@@ -69,7 +69,7 @@ class OnlineConfig:
     train_steps: int = 24                  # extractor_trainer max_steps
     batch: int = 2
     crop: int = 128
-    checkpoint_every_steps: int = 24       # also the held-out loss period; one checkpoint (each costs a map re-description, ~80 s)
+    checkpoint_every_steps: int = 24       # also the held-out loss period; one checkpoint (each costs the localizer a map re-description)
     r2d2_options: dict = field(default_factory=lambda: {"min_size": 64})  # R2D2 pyramid for 200x100 images
     max_keypoints: int = 1024
     timeout_s: float = 540.0               # hard bound on the whole graph (the main job's 9 minutes)

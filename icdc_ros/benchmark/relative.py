@@ -105,14 +105,6 @@ def main(bags: list[Path], poses: str, out: Path, extractor: str = DEFAULT_EXTRA
     trajs, skipped = load_benchmark_trajectories(bags, poses)
     ex = ex or make_extractor(extractor, weights, max_keypoints, extractor_options)
     by_name = {n: (t, i) for t in trajs for i, n in enumerate(t.names)}
-    cache: dict[str, dict] = {}
-
-    def feats(name: str) -> dict:
-        if name not in cache:
-            t, i = by_name[name]
-            cache[name] = ex.extract(t.images[i])
-        return cache[name]
-
     errors: dict[tuple[str, str], list[float]] = {}
     jobs, empty = [], []
     rng = np.random.default_rng(seed)
@@ -123,8 +115,11 @@ def main(bags: list[Path], poses: str, out: Path, extractor: str = DEFAULT_EXTRA
         if not pairs:
             empty.append({"reference": ref.traj, "query": query.traj, "reason": "no keyframes in range"})
         jobs += [(ref.traj, query.traj, a, b, int(rng.integers(2**31))) for a, b in pairs]
+    # every image of a pair once, torch on all its threads first; then the estimator threads
+    cache: dict[str, dict] = {}
     for name in tqdm(dict.fromkeys(n for job in jobs for n in job[2:4]), desc="extract", unit="img", leave=False):
-        feats(name)  # torch first, on all its threads; then the estimator threads
+        t, i = by_name[name]
+        cache[name] = ex.extract(t.images[i])
 
     def run(job: tuple) -> dict:
         ref, query, a, b, pair_seed = job

@@ -182,14 +182,17 @@ def train_run(cfg: NerfConfig, fr: Frames, idx: list[int], kps, tf: SceneTransfo
     px = pixel_rays(fr, idx, tf, dev)
     kr = keypoint_rays(fr, kps, tf, dev)
     gen = torch.Generator(device=dev).manual_seed(seed + step)
-    by_steps = max_steps > 0
-    bar = tqdm(total=max_steps if by_steps else int(budget_s), initial=step if by_steps else int(elapsed),
-               unit="step" if by_steps else "s", desc=desc, leave=False)
+    total, unit = (max_steps, "step") if max_steps > 0 else (budget_s, "s")
+
+    def spent() -> float:  # the budget used so far, in its unit
+        return step if max_steps > 0 else elapsed
+
+    bar = tqdm(total=int(total), initial=int(spent()), unit=unit, desc=desc, leave=False)
     last_ckpt = time.monotonic()
-    while (step < max_steps) if by_steps else (elapsed < budget_s):
+    while spent() < total:
         t0 = time.perf_counter()
         for group in opt.param_groups:
-            group["lr"] = cfg.lr * 0.1 ** ((step / max_steps) if by_steps else (elapsed / budget_s))
+            group["lr"] = cfg.lr * 0.1 ** (spent() / total)
         pi = torch.randint(0, len(px.o), (cfg.rays_per_step,), generator=gen, device=dev)
         ki = torch.randint(0, len(kr.o), (cfg.depth_rays_per_step,), generator=gen, device=dev)
         o = torch.cat([px.o[pi], kr.o[ki]])
@@ -217,7 +220,7 @@ def train_run(cfg: NerfConfig, fr: Frames, idx: list[int], kps, tf: SceneTransfo
                                 f"the map's (density piled up at the camera)")
         dt = time.perf_counter() - t0
         elapsed += dt
-        bar.update((step if by_steps else int(elapsed)) - bar.n)
+        bar.update(int(spent()) - bar.n)
         if step % 10 == 0:
             bar.set_postfix(step=step, psnr=f"{-10 * math.log10(max(l_rgb.item(), 1e-10)):.1f}", l1=f"{l1.item():.3f}")
         if time.monotonic() - last_ckpt > cfg.checkpoint_every_s:

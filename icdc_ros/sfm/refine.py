@@ -162,7 +162,8 @@ def build_map(fr: Frames, feats: dict, verified: dict, cfg: MapConfig) -> tuple[
     rec = None
     mode = resolve_anchor_mode(cfg, fr.cameras)
     priors = mode == "priors" and len(anchors) >= 3
-    log["anchors"] = "priors" if priors else ("aligned" if mode == "aligned" else "fixed")
+    aligned = mode == "aligned" and len(anchors) >= 3  # both need 3 anchors, else anchors stay fixed
+    log["anchors"] = "priors" if priors else ("aligned" if aligned else "fixed")
     if cfg.vio_sigma_m is None:
         prior_idx, prior_sigma = anchors, np.full(len(anchors), cfg.gnss_sigma_m)
     else:
@@ -181,7 +182,7 @@ def build_map(fr: Frames, feats: dict, verified: dict, cfg: MapConfig) -> tuple[
         T = tri.poses_of(rec, len(fr.names))
         log["stages"].append({"stage": f"anchors_{'priors' if priors else 'fixed'}_{thr:g}px", "points": rec.num_points3D(),
                               "removed_obs": removed, **extra, **asdict(st)})
-    if mode == "aligned" and len(anchors) >= 3:
+    if aligned:
         fixed = pycolmap.Reconstruction(rec)
         st = tri.bundle_adjust(rec, fix_gauge=True)
         removed = tri.filter_observations(rec, 2.0)
