@@ -83,6 +83,44 @@ def test_crossing_depth_interpolated_inside_interval():
     assert math.isnan(float(depth))                     # not absorbed → NaN
 
 
+def _reference_hash_grid(g: HashGrid, u: torch.Tensor) -> torch.Tensor:
+    """Instant-NGP's encoding written plainly (int64, one corner at a time): the spec of HashGrid."""
+    from icdc_ros.nerf.field import PRIMES
+
+    x = u[:, None, :] * g.res[None, :, None]
+    x0 = torch.floor(x).long()
+    f = x - x0
+    res1 = g.res.long() + 1
+    out = 0
+    for c in range(8):
+        bit = torch.tensor([(c >> 2) & 1, (c >> 1) & 1, c & 1])
+        v = x0 + bit
+        dense = v[..., 0] + v[..., 1] * res1 + v[..., 2] * res1 * res1
+        hashed = (v[..., 0] * PRIMES[0]) ^ (v[..., 1] * PRIMES[1]) ^ (v[..., 2] * PRIMES[2])
+        idx = torch.where(g.dense[None], dense, hashed) % g.size + torch.arange(g.levels) * g.size
+        w = torch.where(bit.bool(), f, 1 - f).prod(-1)
+        out = out + g.table.reshape(-1, g.features)[idx] * w[..., None]
+    return out.reshape(len(u), -1)
+
+
+@pytest.mark.parametrize("args", [(12, 13, 2, 16, 4096), (4, 10, 2, 4, 64), (3, 8, 4, 4, 64)])
+def test_hash_grid_equals_the_reference_encoding(args):
+    torch.manual_seed(0)
+    g = HashGrid(*args)
+    with torch.no_grad():
+        g.table.normal_()
+    u = torch.rand(3000, 3)
+    ref = _reference_hash_grid(g, u)
+    out = g(u)
+    assert torch.allclose(out, ref, atol=1e-5)
+    r = torch.randn_like(ref)
+    (grad_ref,) = torch.autograd.grad((ref * r).sum(), g.table)
+    (grad,) = torch.autograd.grad((g(u) * r).sum(), g.table)
+    assert torch.allclose(grad, grad_ref, atol=1e-4)
+    with pytest.raises(ValueError, match="no gradient"):
+        g(u.requires_grad_())
+
+
 def test_hash_grid_gradients_and_dense_levels():
     g = HashGrid(4, 10, 2, 4, 64)
     assert g.dense.tolist()[:1] == [True] and not g.dense.tolist()[-1]
@@ -249,3 +287,67 @@ def test_steps_budget_trains_exactly_that_many_steps(trained, tmp_path):
         assert [r["steps"] for r in m["runs"]] == [7] and m["steps"] == 7
     assert T.provenance_of(cfg, "b", "m", 0, 60.0, 7) != T.provenance_of(cfg, "b", "m", 0, 60.0)
     assert T.provenance_of(cfg, "b", "m", 0, 60.0) == T.provenance_of(cfg, "b", "m", 0, 60.0, 0)
+
+
+def test_interlevel_loss_zero_when_the_proposal_bounds_the_field():
+    from icdc_ros.nerf.sampler import interlevel_loss
+
+    prop_e = torch.linspace(1.0, 9.0, 9)[None]                   # 8 proposal intervals of 1 m
+    prop_w = torch.tensor([[0, 0, 0, 0.9, 0.1, 0, 0, 0]])        # mass on [4, 5)
+    fine_e = torch.tensor([[4.0, 4.2, 4.4, 4.6, 4.8, 5.0]])
+    w = torch.tensor([[0.1, 0.2, 0.4, 0.2, 0.05]])               # inside [4, 5): bounded by 0.9
+    assert float(interlevel_loss(fine_e, w, prop_e, prop_w)) == 0.0
+    far = fine_e + 2.0                                           # the field's mass where the proposal has none
+    miss = interlevel_loss(far, w, prop_e, prop_w)
+    assert float(miss) == pytest.approx(float((w ** 2 / (w + 1e-7)).sum()), rel=1e-4)
+    p = prop_w.clone().requires_grad_()
+    interlevel_loss(far, w, prop_e, p).backward()
+    assert float(p.grad[0, 5:7].min()) < 0                       # pulls proposal mass onto [6, 7]
+
+
+@pytest.mark.parametrize("sampler", ["proposal", "occupancy", "naive"])
+def test_every_sampler_trains_and_renders(trained, tmp_path, sampler):
+    """Each sampler learns depth from the map in a few steps (loose bound: a tiny block, seconds of
+    training), its weights reload through the renderer, and only the proposal sampler stores the
+    proposal net (its shape is part of the field hash)."""
+    from icdc_ros.nerf import train as T
+    from icdc_ros.nerf.render import load_renderer
+    from icdc_ros.nerf.testmap import truth_depths
+    from icdc_ros.sfm.frames import load_trajectory
+
+    root, _ = trained
+    cfg = NerfConfig.from_dict({**TINY.to_dict(), "sampler": sampler, "keypoint_error_threshold_m": 1e3})
+    man = T.train([BAG], root / "map", tmp_path / "n", cfg, 60.0, holdout_every=5, shard=(0, 2), steps=60)[0]
+    assert man["status"] == "trained" and man["config"]["sampler"] == sampler
+    r = load_renderer(tmp_path / "n", "P1_sunny")
+    assert (r.models[0].field.proposal is not None) == (sampler == "proposal")
+    tr = load_trajectory(BAG, "cam0", images=False)
+    truth = truth_depths(BAG)[int(tr.stamps_ns[0])]
+    d = r.render_depth(tr.T_w_c[0], tr.camera)
+    ok = np.isfinite(truth) & (truth < 20)
+    rel = np.abs(np.nan_to_num(d[ok], nan=0.0) - truth[ok]) / truth[ok]
+    assert float(np.median(rel)) < 0.3
+    other = NerfConfig.from_dict({**cfg.to_dict(), "prop_levels": 3})
+    assert (other.field_hash() != cfg.field_hash()) == (sampler == "proposal")
+
+
+def test_eval_depth_render_poses(trained, tmp_path):
+    """--poses map renders where the training map puts the frames (here the bag's poses), truth at the
+    true poses; the report carries the render poses' error against the truth."""
+    from icdc_ros.nerf import evaluate
+
+    root, _ = trained
+    at_map = evaluate.evaluate(root / "nerf", BAG, tmp_path / "m", max_frames=2, poses="map")
+    at_bag = evaluate.evaluate(root / "nerf", BAG, tmp_path / "b", max_frames=2, poses="bag")
+    at_truth = evaluate.evaluate(root / "nerf", BAG, tmp_path / "t", max_frames=2, poses="truth")
+    for k, v in at_bag["pose_error"].items():                   # the test map was built from the bag's poses
+        assert at_map["pose_error"][k] == pytest.approx(v, abs=1e-6)
+    m, b = at_map["summary"]["all"]["crossing_le20m"], at_bag["summary"]["all"]["crossing_le20m"]
+    assert m["median_abs_m"] == pytest.approx(b["median_abs_m"], abs=1e-3)
+    assert 0.005 < at_bag["pose_error"]["median_position_m"] < 0.5
+    assert at_truth["pose_error"]["median_position_m"] == 0.0
+    assert at_truth["summary"]["all"]["crossing_le20m"] != at_bag["summary"]["all"]["crossing_le20m"]
+    assert "rendered at the truth poses" in (tmp_path / "t" / "report.md").read_text()
+    with pytest.raises(InputError, match="--poses"):
+        evaluate.render_poses(BAG, type("R", (), {"partition": {"map": str(tmp_path / "gone")},
+                                                  "nerf_dir": root / "nerf", "traj": "P1_sunny"})(), "map")

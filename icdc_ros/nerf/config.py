@@ -8,6 +8,9 @@ from dataclasses import asdict, dataclass, fields
 from icdc_ros.utils import InputError
 
 
+SAMPLERS = ("proposal", "occupancy", "naive")
+
+
 @dataclass(frozen=True)
 class NerfConfig:
     # blocks (paper: ≈ 64 m between the farthest frames, +20 % buffer per dimension)
@@ -29,8 +32,15 @@ class NerfConfig:
     hidden: int = 64
     geo_features: int = 15
     # sampling
-    sampler: str = "occupancy"        # occupancy (grid-pruned proposal + importance) | naive (64 uniform in disparity)
-    n_candidates: int = 64            # proposal samples per ray, log-spaced, pruned by the occupancy grid
+    sampler: str = "proposal"         # proposal (a small density net bounds the field's weights, mip-NeRF 360)
+                                      # | occupancy (grid-pruned, the field as its own proposal)
+                                      # | naive (64 uniform in disparity)
+    n_candidates: int = 64            # proposal samples per ray, log-spaced (pruned by the grid in occupancy)
+    prop_levels: int = 5              # proposal density net: hash grid levels, table size, finest level, MLP width
+    prop_log2_size: int = 12
+    prop_max_res: int = 512
+    prop_hidden: int = 16
+    interlevel_weight: float = 1.0    # the proposal's weights must bound the field's (mip-NeRF 360 L_prop)
     n_fine: int = 32                  # importance samples per ray (these carry the gradients)
     n_naive: int = 64
     near_m: float = 0.5
@@ -42,9 +52,9 @@ class NerfConfig:
     # training
     rays_per_step: int = 512
     depth_rays_per_step: int = 128
-    lr: float = 1e-2
-    depth_weight: float = 0.05        # DS-NeRF ray-termination cross-entropy
-    depth_l1_weight: float = 0.5      # relative L1 on the expected depth of keypoint rays
+    lr: float = 2e-2
+    depth_weight: float = 0.2         # DS-NeRF ray-termination cross-entropy
+    depth_l1_weight: float = 0.2      # relative L1 on the expected depth of keypoint rays
     depth_sigma_rel: float = 0.01     # σ of the keypoint depth prior: rel · z + abs
     depth_sigma_abs_m: float = 0.03
     runs: int = 1                     # runs per try, each on a slightly transformed scene (paper: several)
@@ -56,8 +66,8 @@ class NerfConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.sampler not in ("occupancy", "naive"):
-            raise InputError(f"nerf config: sampler must be 'occupancy' or 'naive', got {self.sampler!r}")
+        if self.sampler not in SAMPLERS:
+            raise InputError(f"nerf config: sampler must be one of {', '.join(SAMPLERS)}, got {self.sampler!r}")
         if not (0 < self.opacity_threshold < 1):
             raise InputError(f"nerf config: opacity_threshold must be in (0, 1), got {self.opacity_threshold}")
         if self.block_size_m <= 0 or self.block_buffer < 0:
@@ -78,7 +88,10 @@ class NerfConfig:
         """Hash of the options that shape the weights file (a checkpoint must match it to load)."""
         keys = ("cascades", "grid_resolution", "hash_levels", "hash_log2_size", "hash_features", "hash_base_res",
                 "hash_max_res", "hidden", "geo_features")
-        return sha256_json({k: getattr(self, k) for k in keys})[:16]
+        shape = {k: getattr(self, k) for k in keys}
+        if self.sampler == "proposal":      # only then are the proposal net's weights in the file
+            shape.update({k: getattr(self, k) for k in ("prop_levels", "prop_log2_size", "prop_max_res", "prop_hidden")})
+        return sha256_json(shape)[:16]
 
     def hash(self) -> str:
         return sha256_json(self.to_dict())[:16]

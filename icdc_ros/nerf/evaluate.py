@@ -3,7 +3,13 @@
 within 15 cm, median relative error, coverage — a NaN where the truth is valid counts as a miss (it is in
 the denominator of "within 15 cm" and of coverage, never excluded); errors are over covered pixels.
 Both the 0.5-opacity crossing depth and the expected depth are reported; PSNR/SSIM of the rendered
-image. Writes report.json, report.md and depth.png (rendered vs true depth and the error map)."""
+image. Writes report.json, report.md and depth.png (rendered vs true depth and the error map).
+
+Frames are rendered at ``--poses``: ``map`` (default: the pose the map that trained the NeRF gives the
+frame — the NeRF's own frame of reference), ``bag`` (the recording's ``camera/pose``) or ``truth``
+(``ground_truth/pose``). The true depth belongs to the true pose, so a render pose's error shows up as
+depth error (≈ z²/h per radian of pitch on the road); the report gives the render poses' error against
+the truth so that the NeRF's share can be told from the map's."""
 from __future__ import annotations
 
 import argparse
@@ -56,16 +62,58 @@ def ssim(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.mean(vals))
 
 
-def evaluate(nerf_dir: Path, bag: Path, out: Path, frames: str = "held-out", max_frames: int = 0) -> dict:
+POSES = ("map", "bag", "truth")
+
+
+def render_poses(bag: Path, renderer, poses: str) -> dict[str, np.ndarray]:
+    """{frame identity: T_w_c} of the bag's cam0 frames from the map, the bag or the truth."""
+    from icdc_ros.sfm.frames import load_trajectory
+
+    if poses not in POSES:
+        raise InputError(f"--poses must be one of {', '.join(POSES)}, got {poses!r}")
+    tr = load_trajectory(bag, "cam0", images=False)
+    if poses == "bag":
+        return dict(zip(tr.names, tr.T_w_c))
+    if poses == "truth":
+        if tr.T_gt is None:
+            raise InputError(f"bag {bag} has no ground_truth/pose (--poses truth needs a synthetic bag)")
+        return dict(zip(tr.names, tr.T_gt))
+    from icdc_ros.nerf.inputs import read_map_observations
+
+    model = Path(renderer.partition.get("map", ""))
+    if not (model / "images.bin").is_file() and not (model / "images.txt").is_file():
+        raise InputError(f"{renderer.nerf_dir}: the map the blocks of {renderer.traj} were trained on ({model}) is not "
+                         f"here; pass --poses bag or --poses truth")
+    obs = read_map_observations(model)
+    return {n: (obs[n][2] if n in obs else T) for n, T in zip(tr.names, tr.T_w_c)}
+
+
+def pose_errors(T: dict[str, np.ndarray], truth: dict[str, np.ndarray]) -> dict:
+    """Median and max position (m) and rotation (°) error of render poses against the truth."""
+    from icdc_ros.geometry.poses import rotation_angle_deg
+
+    names = [n for n in T if n in truth]
+    if not names:
+        return {}
+    dp = np.array([np.linalg.norm(T[n][:3, 3] - truth[n][:3, 3]) for n in names])
+    dr = np.array([rotation_angle_deg(T[n][:3, :3].T @ truth[n][:3, :3]) for n in names])
+    return {"frames": len(names), "median_position_m": float(np.median(dp)), "max_position_m": float(dp.max()),
+            "median_rotation_deg": float(np.median(dr)), "max_rotation_deg": float(dr.max())}
+
+
+def evaluate(nerf_dir: Path, bag: Path, out: Path, frames: str = "held-out", max_frames: int = 0,
+             poses: str = "map") -> dict:
     traj = bagio.bag_trajectory(bag)
     r = load_renderer(nerf_dir, traj)
     r.check_bag(bag)
+    at = render_poses(bag, r, poses)
+    gt = render_poses(bag, r, "truth") if poses != "truth" else at
     truth = truth_depths(bag)
     if not truth:
         raise InputError(f"bag {bag} has no ground_truth/depth (eval-depth needs a synthetic bag)")
     images = {bagio.stamp_ns_of(m.decode().header): bagio.image_from_msg(m.decode())
               for m in bagio.iter_bag(bag, [bagio.topic(traj, "camera/image_raw")])}
-    todo = list(bag_frames(bag, frames, r))
+    todo = [(name, at[name], cam) for name, _, cam in bag_frames(bag, frames, r)]
     if max_frames:
         todo = todo[:max_frames]
     if not todo:
@@ -103,7 +151,8 @@ def evaluate(nerf_dir: Path, bag: Path, out: Path, frames: str = "held-out", max
             for m in RANGES_M:
                 s[f"{key}_le{int(m)}m"] = depth_metrics(P, t, m)
         summary[b] = s
-    report = {"traj": traj, "nerf": str(nerf_dir), "bag": str(bag), "frames": frames, "summary": summary,
+    report = {"traj": traj, "nerf": str(nerf_dir), "bag": str(bag), "frames": frames, "poses": poses,
+              "pose_error": pose_errors({n: at[n] for n, _, _ in todo}, gt), "summary": summary,
               "per_frame": per_frame, "targets": {"le20m_median_abs_m": 0.10, "le20m_within_15cm": 0.80,
                                                   "le20m_coverage": 0.95, "le40m_median_rel": 0.02}}
     with atomic_path(out) as tmp:
@@ -115,7 +164,11 @@ def evaluate(nerf_dir: Path, bag: Path, out: Path, frames: str = "held-out", max
 
 
 def markdown(rep: dict) -> str:
-    lines = [f"# Depth quality: {rep['traj']} ({rep['frames']} frames)", "",
+    pe = rep.get("pose_error") or {}
+    lines = [f"# Depth quality: {rep['traj']} ({rep['frames']} frames, rendered at the {rep.get('poses', 'bag')} poses)", "",
+             f"Render poses against the truth: median {pe.get('median_position_m', float('nan')):.3f} m / "
+             f"{pe.get('median_rotation_deg', float('nan')):.3f}°, max {pe.get('max_position_m', float('nan')):.3f} m / "
+             f"{pe.get('max_rotation_deg', float('nan')):.3f}° (a pose error shows up as depth error).", "",
              "| block | frames | depth | range | median abs (m) | within 15 cm | median rel | coverage | PSNR | SSIM |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for b, s in rep["summary"].items():
@@ -157,12 +210,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bag", required=True, type=Path, metavar="BAG", help="synthetic bag with ground_truth/depth")
     parser.add_argument("--out", required=True, type=Path, metavar="DIR")
     parser.add_argument("--frames", choices=("held-out", "all"), default="held-out")
+    parser.add_argument("--poses", choices=POSES, default="map",
+                        help="render at the training map's poses (default), the bag's camera/pose, or the truth")
     parser.add_argument("--overwrite", action="store_true")
 
 
 def run(args: argparse.Namespace) -> int:
     check_output_path(args.out, args.overwrite)
-    rep = evaluate(args.nerf, args.bag, args.out, args.frames)
+    rep = evaluate(args.nerf, args.bag, args.out, args.frames, poses=args.poses)
     a = rep["summary"]["all"]
     logger.info("%s: ≤20 m median abs %.3f m, within 15 cm %.1f %%, coverage %.1f %%; ≤40 m median rel %.2f %% → %s",
                 rep["traj"], a["crossing_le20m"]["median_abs_m"], 100 * a["crossing_le20m"]["within_15cm"],

@@ -34,41 +34,83 @@ def trunc_exp(x: torch.Tensor) -> torch.Tensor:
     return _TruncExp.apply(x)
 
 
+def _int32(p: int) -> int:
+    """The low 32 bits of p as a signed int32 (the hash keeps only low bits, so int32 wrap-around is exact)."""
+    p &= 0xFFFFFFFF
+    return p - (1 << 32) if p >= 1 << 31 else p
+
+
+class _CornerGather(torch.autograd.Function):
+    """out[l, p] = Σ_c w[c, l, p] · table[idx[c, l, p]] for a table of S rows × F features; the gradient
+    goes to the table only (positions are inputs, never learnt). Two-float rows are gathered as one
+    8-byte word each, and the backward scatters one feature plane at a time (both ~1.5× faster on CPU
+    than row-wise index_select / index_add)."""
+
+    @staticmethod
+    def forward(ctx, table: torch.Tensor, idx: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        S, F = table.shape
+        flat = idx.reshape(-1)
+        if F == 2 and table.dtype == torch.float32:
+            emb = table.contiguous().view(-1).view(torch.float64).index_select(0, flat).view(torch.float32)
+        else:
+            emb = table.index_select(0, flat)
+        ctx.save_for_backward(idx, w)
+        ctx.S = S
+        return emb.reshape(*idx.shape, F).mul_(w[..., None]).sum(0)
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor):
+        idx, w = ctx.saved_tensors
+        flat = idx.reshape(-1).long()
+        grad = torch.zeros(g.shape[-1], ctx.S, dtype=g.dtype, device=g.device)
+        for k, gk in enumerate(g.movedim(-1, 0)):
+            grad[k].scatter_add_(0, flat, (w * gk[None]).reshape(-1))
+        return grad.T, None, None
+
+
 class HashGrid(nn.Module):
     def __init__(self, levels: int, log2_size: int, features: int, base_res: int, max_res: int):
         super().__init__()
         self.levels, self.size, self.features = levels, 2 ** log2_size, features
         growth = math.exp((math.log(max_res) - math.log(base_res)) / max(levels - 1, 1))
         res = [int(math.floor(base_res * growth ** l)) for l in range(levels)]
+        dense = [(r + 1) ** 3 <= self.size for r in res]
+        self.n_dense = sum(dense)              # resolutions grow, so the dense levels come first
         self.register_buffer("res", torch.tensor(res, dtype=torch.float32), persistent=False)
-        self.register_buffer("dense", torch.tensor([(r + 1) ** 3 <= self.size for r in res]), persistent=False)
+        self.register_buffer("dense", torch.tensor(dense), persistent=False)
         self.table = nn.Parameter(torch.empty(levels, self.size, features).uniform_(-1e-4, 1e-4))
-        self.register_buffer("primes", torch.tensor(PRIMES, dtype=torch.int64), persistent=False)
+        self.register_buffer("primes", torch.tensor([_int32(p) for p in PRIMES], dtype=torch.int32), persistent=False)
+        self.register_buffer("offset", torch.arange(levels, dtype=torch.int32) * self.size, persistent=False)
+        r1 = torch.tensor(res, dtype=torch.int32) + 1
+        self.register_buffer("strides", torch.stack([torch.ones_like(r1), r1, r1 * r1]), persistent=False)  # 3×L
 
     @property
     def out_dim(self) -> int:
         return self.levels * self.features
 
     def forward(self, u: torch.Tensor) -> torch.Tensor:
-        """u: P×3 in [0, 1] → P×(levels·features). Corners are combined per axis by broadcasting
-        (P×L×2 per axis → P×L×2×2×2), never as a P×L×8×3 tensor."""
-        P = len(u)
-        x = u[:, None, :] * self.res[None, :, None]                      # P×L×3
+        """u: P×3 in [0, 1] → P×(levels·features). Laid out axis × corner × level × point so that every
+        broadcast runs over contiguous level×point planes, in int32 (the table index needs only the low
+        log2_size bits; the level offset is xor-ed into the x term, which equals adding it)."""
+        if u.requires_grad:
+            raise ValueError("HashGrid: positions get no gradient (pass a tensor that does not require grad)")
+        P, L, nd = len(u), self.levels, self.n_dense
+        x = u.T.contiguous()[:, None, :] * self.res[None, :, None]       # 3×L×P
         x0 = torch.floor(x)
         f = x - x0
-        v = x0.long()[..., None] + torch.arange(2, device=u.device)       # P×L×3×2
-        r1 = self.res.long()[None, :, None] + 1
-        vx, vy, vz = v[:, :, 0], v[:, :, 1], v[:, :, 2]                    # P×L×2 each
-        dense = (vx[..., :, None, None] + (vy * r1)[..., None, :, None] + (vz * r1 * r1)[..., None, None, :])
-        h = v * self.primes[None, None, :, None]
-        hashed = torch.bitwise_xor(torch.bitwise_xor(h[:, :, 0][..., :, None, None], h[:, :, 1][..., None, :, None]),
-                                   h[:, :, 2][..., None, None, :])
-        idx = torch.where(self.dense[None, :, None, None, None], dense, hashed) & (self.size - 1)
-        idx = idx + (torch.arange(self.levels, device=u.device) * self.size)[None, :, None, None, None]
-        wa = torch.stack([1 - f, f], -1)                                  # P×L×3×2
-        w = wa[:, :, 0][..., :, None, None] * wa[:, :, 1][..., None, :, None] * wa[:, :, 2][..., None, None, :]
-        emb = self.table.reshape(-1, self.features).index_select(0, idx.reshape(-1)).reshape(P, self.levels, 8, -1)
-        return (emb * w.reshape(P, self.levels, 8, 1)).sum(2).reshape(P, -1)
+        v0 = x0.int()
+        v = torch.stack([v0, v0 + 1], 1)                                  # 3×2×L×P (axis, corner bit)
+        a = (v * self.primes[:, None, None, None]) & (self.size - 1)
+        a[0] ^= self.offset[None, :, None]
+        idx = (a[0][:, None, None] ^ a[1][None, :, None]) ^ a[2][None, None, :]   # 2×2×2×L×P
+        if nd:
+            d = v[:, :, :nd] * self.strides[:, None, :nd, None]
+            d[0] += self.offset[None, :nd, None]
+            idx[:, :, :, :nd] = (d[0][:, None, None] + d[1][None, :, None]) + d[2][None, None, :]
+        wa = torch.stack([1 - f, f], 1)                                   # 3×2×L×P
+        w = (wa[0][:, None, None] * wa[1][None, :, None]) * wa[2][None, None, :]
+        out = _CornerGather.apply(self.table.reshape(-1, self.features), idx.reshape(8, L, P), w.reshape(8, L, P))
+        return out.permute(1, 0, 2).reshape(P, -1)
 
 
 def sh_deg2(d: torch.Tensor) -> torch.Tensor:
@@ -79,9 +121,27 @@ def sh_deg2(d: torch.Tensor) -> torch.Tensor:
                         1.09254843 * x * z, 0.54627422 * (x * x - y * y)], -1)
 
 
+class ProposalField(nn.Module):
+    """Density only, coarse and cheap (mip-NeRF 360's proposal MLP, nerfacto's hash-grid form): trained to
+    bound the main field's weights from above, so that a surface thin enough for an accurate depth is
+    still found by the coarse pass that places the fine samples."""
+
+    def __init__(self, cfg: NerfConfig):
+        super().__init__()
+        self.half_extent = 2.0 ** (cfg.cascades - 1) / 2
+        self.grid = HashGrid(cfg.prop_levels, cfg.prop_log2_size, 2, cfg.hash_base_res, cfg.prop_max_res)
+        self.mlp = nn.Sequential(nn.Linear(self.grid.out_dim, cfg.prop_hidden), nn.ReLU(), nn.Linear(cfg.prop_hidden, 1))
+
+    def density(self, x_n: torch.Tensor) -> torch.Tensor:
+        u = (x_n / (2 * self.half_extent) + 0.5).clamp(0, 1 - 1e-6)
+        inside = (x_n.abs() < self.half_extent).all(-1)
+        return trunc_exp(self.mlp(self.grid(u))[:, 0] - 1.0) * inside
+
+
 class NerfField(nn.Module):
     def __init__(self, cfg: NerfConfig, channels: int = 1):
         super().__init__()
+        self.proposal = ProposalField(cfg) if cfg.sampler == "proposal" else None
         self.half_extent = 2.0 ** (cfg.cascades - 1) / 2     # outermost box half-size (normalised units)
         self.grid = HashGrid(cfg.hash_levels, cfg.hash_log2_size, cfg.hash_features, cfg.hash_base_res, cfg.hash_max_res)
         self.density_mlp = nn.Sequential(nn.Linear(self.grid.out_dim, cfg.hidden), nn.ReLU(),

@@ -5,6 +5,11 @@ A ray is (o_n, d_n) in normalised coordinates with x_n(t) = o_n + t · d_n and t
 evaluated at their midpoint: α_i = 1 − exp(−σ_i |d_n| Δt_i), T_i = Π_{j<i} (1 − α_j), w_i = T_i α_i.
 
 Samplers (``NerfConfig.sampler``):
+- ``proposal`` (default): ``n_candidates`` log-spaced intervals whose densities come from the small
+  proposal net (``field.proposal``); ``n_fine`` + 1 edges importance-sampled from its weights, where the
+  field is evaluated and rendered. Training pulls the proposal's weights above the field's
+  (``interlevel_loss``), as mip-NeRF 360 / nerfacto: the field may then be as thin as the truth, which a
+  field that is its own proposal cannot (a 1 cm surface between 0.9 m apart candidates is invisible).
 - ``occupancy``: ``n_candidates`` log-spaced proposal intervals, pruned by the cascaded occupancy grid
   (empty cells are skipped: no field evaluation there), densities of the occupied ones from the same
   field without gradient; then ``n_fine`` + 1 interval edges importance-sampled from those weights, where
@@ -179,6 +184,13 @@ def render_rays(field: NerfField, grid: OccupancyGrid | None, cfg: NerfConfig, o
             u = u.clamp(0, 1)
         ce = near[:, None] * torch.pow((far / near)[:, None], u)             # log-spaced proposal edges
         cm = 0.5 * (ce[:, 1:] + ce[:, :-1])
+    if cfg.sampler == "proposal":
+        x = (o_n[:, None] + cm[..., None] * d_n[:, None]).reshape(-1, 3)
+        with torch.set_grad_enabled(train and torch.is_grad_enabled()):
+            prop_w, _ = composite(field.proposal.density(x).reshape(cm.shape), ce, dn, cfg.opacity_threshold)
+        edges = _sample_pdf(ce, prop_w.detach() + 1e-5, cfg.n_fine + 1, stratified=train).detach()
+        edges, _ = torch.sort(edges, -1)
+    elif cfg.sampler == "occupancy":
         with torch.no_grad():
             x = o_n[:, None] + cm[..., None] * d_n[:, None]
             occ = grid.lookup(x) if grid is not None else torch.ones_like(cm, dtype=torch.bool)
@@ -199,5 +211,20 @@ def render_rays(field: NerfField, grid: OccupancyGrid | None, cfg: NerfConfig, o
     color = (w[..., None] * rgb).sum(1) + (1 - acc)[:, None] * torch.sigmoid(field.background)[None]
     expected = (w * mids).sum(-1) / acc.clamp_min(1e-9)
     expected = torch.where(acc >= cfg.opacity_threshold, expected, torch.full_like(expected, math.nan))
-    return {"depth": depth, "depth_expected": expected, "rgb": color, "acc": acc, "weights": w, "edges": edges,
-            "mids": mids}
+    out = {"depth": depth, "depth_expected": expected, "rgb": color, "acc": acc, "weights": w, "edges": edges,
+           "mids": mids}
+    if cfg.sampler == "proposal":
+        out.update(prop_edges=ce, prop_weights=prop_w)
+    return out
+
+
+def interlevel_loss(edges: torch.Tensor, w: torch.Tensor, prop_edges: torch.Tensor, prop_w: torch.Tensor) -> torch.Tensor:
+    """mip-NeRF 360's L_prop: each fine interval's weight w_i (no gradient) should not exceed the proposal
+    weight over the proposal intervals that overlap it; Σ max(0, w_i − bound_i)² / (w_i + ε), per ray."""
+    w = w.detach()
+    edges = edges.detach()
+    cw = torch.cat([torch.zeros_like(prop_w[:, :1]), torch.cumsum(prop_w, -1)], -1)
+    lo = (torch.searchsorted(prop_edges.contiguous(), edges[:, :-1].contiguous(), right=True) - 1).clamp(0, prop_w.shape[1])
+    hi = torch.searchsorted(prop_edges.contiguous(), edges[:, 1:].contiguous(), right=False).clamp(0, prop_w.shape[1])
+    bound = cw.gather(1, hi) - cw.gather(1, lo)
+    return (torch.clamp(w - bound, min=0) ** 2 / (w + 1e-7)).sum(-1).mean()

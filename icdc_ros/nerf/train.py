@@ -34,7 +34,7 @@ from icdc_ros.nerf.field import NerfField
 from icdc_ros.nerf.inputs import (Frames, bag_digest, find_model, load_frames, model_digest,
                                   read_map_observations)
 from icdc_ros.nerf.normalize import SceneTransform, drop_far_points, fit_transform, share_inside_box
-from icdc_ros.nerf.sampler import OccupancyGrid, render_rays
+from icdc_ros.nerf.sampler import OccupancyGrid, interlevel_loss, render_rays
 from icdc_ros.utils import InputError, logger
 
 
@@ -156,8 +156,9 @@ def make_grid(cfg: NerfConfig, fr: Frames, idx: list[int], tf: SceneTransform, d
 
 
 def make_optimizer(field: NerfField, cfg: NerfConfig) -> torch.optim.Optimizer:
-    return torch.optim.Adam([{"params": [field.grid.table], "eps": 1e-15},
-                             {"params": [p for n, p in field.named_parameters() if n != "grid.table"],
+    tables = [p for n, p in field.named_parameters() if n.endswith("grid.table")]
+    return torch.optim.Adam([{"params": tables, "eps": 1e-15},
+                             {"params": [p for n, p in field.named_parameters() if not n.endswith("grid.table")],
                               "weight_decay": 1e-6}], lr=cfg.lr, betas=(0.9, 0.99))
 
 
@@ -203,6 +204,9 @@ def train_run(cfg: NerfConfig, fr: Frames, idx: list[int], kps, tf: SceneTransfo
         kout = {k: out[k][nb:] for k in ("edges", "weights", "mids")}
         ce, l1 = depth_losses(kout, kr.target[ki], cfg)
         loss = l_rgb + cfg.depth_weight * ce + cfg.depth_l1_weight * l1
+        if "prop_weights" in out:
+            loss = loss + cfg.interlevel_weight * interlevel_loss(out["edges"], out["weights"], out["prop_edges"],
+                                                                  out["prop_weights"])
         if not torch.isfinite(loss):
             bar.close()
             raise RunFailed(f"loss became {loss.item()} at step {step}")
