@@ -27,7 +27,8 @@ test: $(STAMP)
 	$(PY) -m pytest -q --timeout=600 --durations=15 test
 
 # Regenerate the committed sample in bags/ (see README): the bags, then the NeRF blocks of the
-# training places P1, P2 (`sample-nerf`, ~30 min on 2 CPU cores; blocks a loaded CPU starved are retried).
+# training places P1, P2 (`sample-nerf`: 14 min on the idle 2-core CPU, --steps 800 per block, the same
+# blocks whatever the load; abandoned blocks are retried).
 sample: $(STAMP)
 	rm -rf .cache/sample && $(VENV)/bin/icdc synth --preset sample --seed 0 --out .cache/sample
 	rm -rf bags && mkdir -p bags && cp -r .cache/sample/bags/* bags/
@@ -37,7 +38,7 @@ sample-nerf: $(STAMP)
 	for p in P1 P2; do $(VENV)/bin/icdc refine-map --bags bags/$$p/* --out .cache/sample_maps/$$p --overwrite \
 	  || exit 1; done
 	for p in P1 P2; do ICDC_TORCH_THREADS=1 $(VENV)/bin/icdc train-nerf --bags bags/$$p/* --map .cache/sample_maps/$$p \
-	  --out bags/nerf/$$p --minutes 2.5 --holdout-every 10 --overwrite --retry-abandoned & done; wait
+	  --out bags/nerf/$$p --steps 800 --holdout-every 10 --overwrite --retry-abandoned & done; wait
 
 # Benchmarks (figures in the README). The R2D2 one compares against a checkout of naver/r2d2
 # outside this tree: make bench R2D2_OFFICIAL=/tmp/r2d2_official
