@@ -36,13 +36,13 @@ def setup(synth_test_dir, tmp_path_factory) -> dict:
     model = write_truth_map(list(by_traj.values()), root / "map", per_frame=100)
     tiny = NerfConfig(hash_levels=4, hash_log2_size=9, hidden=16, grid_resolution=16, rays_per_step=128,
                       depth_rays_per_step=64, n_candidates=16, n_fine=8, max_tries=1, keypoint_error_threshold_m=1e3)
-    mans = train(list(by_traj.values()), root / "map", root / "nerf", tiny, 0.03)
+    mans = train(list(by_traj.values()), root / "map", root / "nerf", tiny, 0.03, steps=150)  # not load-dependent
     assert mans and all(m["status"] == "trained" for m in mans)
     return {"bags": by_traj, "nerf": root / "nerf", "poses": model / "poses.txt", "root": root}
 
 
 def _cfg(**kw) -> OnlineConfig:
-    return OnlineConfig(**{**dict(train_steps=2, checkpoint_every_steps=2, batch=1, crop=40, query_every=1, map_every=1,
+    return OnlineConfig(**{**dict(train_steps=2, checkpoint_every_steps=2, batch=1, crop=64, query_every=1, map_every=1,
                                   ref_spacing_m=4.0, min_inliers=8, k=3, max_keypoints=256, timeout_s=150.0,
                                   idle_s=5.0), **kw})
 
