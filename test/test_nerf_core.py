@@ -348,6 +348,9 @@ def test_eval_depth_render_poses(trained, tmp_path):
     assert at_truth["pose_error"]["median_position_m"] == 0.0
     assert at_truth["summary"]["all"]["crossing_le20m"] != at_bag["summary"]["all"]["crossing_le20m"]
     assert "rendered at the truth poses" in (tmp_path / "t" / "report.md").read_text()
+    from icdc_ros.sfm.frames import load_trajectory
+
     with pytest.raises(InputError, match="--poses"):
-        evaluate.render_poses(BAG, type("R", (), {"partition": {"map": str(tmp_path / "gone")},
-                                                  "nerf_dir": root / "nerf", "traj": "P1_sunny"})(), "map")
+        evaluate.render_poses(load_trajectory(BAG, "cam0", images=False),
+                              type("R", (), {"partition": {"map": str(tmp_path / "gone")},
+                                             "nerf_dir": root / "nerf", "traj": "P1_sunny"})(), "map")

@@ -65,18 +65,15 @@ def ssim(a: np.ndarray, b: np.ndarray) -> float:
 POSES = ("map", "bag", "truth")
 
 
-def render_poses(bag: Path, renderer, poses: str) -> dict[str, np.ndarray]:
-    """{frame identity: T_w_c} of the bag's cam0 frames from the map, the bag or the truth."""
-    from icdc_ros.sfm.frames import load_trajectory
-
+def render_poses(tr, renderer, poses: str) -> dict[str, np.ndarray]:
+    """{frame identity: T_w_c} of a bag's cam0 trajectory ``tr`` from the map, the bag or the truth."""
     if poses not in POSES:
         raise InputError(f"--poses must be one of {', '.join(POSES)}, got {poses!r}")
-    tr = load_trajectory(bag, "cam0", images=False)
     if poses == "bag":
         return dict(zip(tr.names, tr.T_w_c))
     if poses == "truth":
         if tr.T_gt is None:
-            raise InputError(f"bag {bag} has no ground_truth/pose (--poses truth needs a synthetic bag)")
+            raise InputError(f"bag {tr.bag} has no ground_truth/pose (the truth poses need a synthetic bag)")
         return dict(zip(tr.names, tr.T_gt))
     from icdc_ros.nerf.inputs import read_map_observations
 
@@ -106,14 +103,17 @@ def evaluate(nerf_dir: Path, bag: Path, out: Path, frames: str = "held-out", max
     traj = bagio.bag_trajectory(bag)
     r = load_renderer(nerf_dir, traj)
     r.check_bag(bag)
-    at = render_poses(bag, r, poses)
-    gt = render_poses(bag, r, "truth") if poses != "truth" else at
+    from icdc_ros.sfm.frames import load_trajectory
+
+    tr = load_trajectory(bag, "cam0", images=False)
+    at = render_poses(tr, r, poses)
+    gt = render_poses(tr, r, "truth") if poses != "truth" else at
     truth = truth_depths(bag)
     if not truth:
         raise InputError(f"bag {bag} has no ground_truth/depth (eval-depth needs a synthetic bag)")
     images = {bagio.stamp_ns_of(m.decode().header): bagio.image_from_msg(m.decode())
               for m in bagio.iter_bag(bag, [bagio.topic(traj, "camera/image_raw")])}
-    todo = [(name, at[name], cam) for name, _, cam in bag_frames(bag, frames, r)]
+    todo = [(name, at[name], cam) for name, _, cam in bag_frames(bag, frames, r, tr)]
     if max_frames:
         todo = todo[:max_frames]
     if not todo:
@@ -165,7 +165,7 @@ def evaluate(nerf_dir: Path, bag: Path, out: Path, frames: str = "held-out", max
 
 def markdown(rep: dict) -> str:
     pe = rep.get("pose_error") or {}
-    lines = [f"# Depth quality: {rep['traj']} ({rep['frames']} frames, rendered at the {rep.get('poses', 'bag')} poses)", "",
+    lines = [f"# Depth quality: {rep['traj']} ({rep['frames']} frames, rendered at the {rep['poses']} poses)", "",
              f"Render poses against the truth: median {pe.get('median_position_m', float('nan')):.3f} m / "
              f"{pe.get('median_rotation_deg', float('nan')):.3f}°, max {pe.get('max_position_m', float('nan')):.3f} m / "
              f"{pe.get('max_rotation_deg', float('nan')):.3f}° (a pose error shows up as depth error).", "",

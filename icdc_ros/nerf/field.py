@@ -121,6 +121,15 @@ def sh_deg2(d: torch.Tensor) -> torch.Tensor:
                         1.09254843 * x * z, 0.54627422 * (x * x - y * y)], -1)
 
 
+def box_density(x_n: torch.Tensor, half_extent: float, grid: "HashGrid", mlp: nn.Module) -> tuple[torch.Tensor, torch.Tensor]:
+    """(σ, the MLP's other outputs) at normalised positions: the grid spans the outermost box (±half_extent),
+    σ = trunc_exp(first output − 1) inside it and 0 outside."""
+    u = (x_n / (2 * half_extent) + 0.5).clamp(0, 1 - 1e-6)
+    h = mlp(grid(u))
+    inside = (x_n.abs() < half_extent).all(-1)
+    return trunc_exp(h[:, 0] - 1.0) * inside, h[:, 1:]
+
+
 class ProposalField(nn.Module):
     """Density only, coarse and cheap (mip-NeRF 360's proposal MLP, nerfacto's hash-grid form): trained to
     bound the main field's weights from above, so that a surface thin enough for an accurate depth is
@@ -133,9 +142,7 @@ class ProposalField(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(self.grid.out_dim, cfg.prop_hidden), nn.ReLU(), nn.Linear(cfg.prop_hidden, 1))
 
     def density(self, x_n: torch.Tensor) -> torch.Tensor:
-        u = (x_n / (2 * self.half_extent) + 0.5).clamp(0, 1 - 1e-6)
-        inside = (x_n.abs() < self.half_extent).all(-1)
-        return trunc_exp(self.mlp(self.grid(u))[:, 0] - 1.0) * inside
+        return box_density(x_n, self.half_extent, self.grid, self.mlp)[0]
 
 
 class NerfField(nn.Module):
@@ -152,11 +159,7 @@ class NerfField(nn.Module):
         self.channels = channels
 
     def _geo(self, x_n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        u = (x_n / (2 * self.half_extent) + 0.5).clamp(0, 1 - 1e-6)
-        h = self.density_mlp(self.grid(u))
-        inside = (x_n.abs() < self.half_extent).all(-1)
-        sigma = trunc_exp(h[:, 0] - 1.0) * inside
-        return sigma, h[:, 1:]
+        return box_density(x_n, self.half_extent, self.grid, self.density_mlp)
 
     def density(self, x_n: torch.Tensor) -> torch.Tensor:
         return self._geo(x_n)[0]

@@ -156,11 +156,12 @@ def write_intrinsics(out_dir: Path, traj: str, cam: str, camera: PinholeCamera, 
          "convention": "z-depth metres float32, NaN invalid; pixel centres at integer coordinates"}, indent=1))
 
 
-def bag_frames(bag: Path, frames: str, renderer: TrajectoryRenderer):
-    """(frame identity, T_w_c, camera) of the bag's frames in the NeRF's partition (all or held-out)."""
+def bag_frames(bag: Path, frames: str, renderer: TrajectoryRenderer, tr=None):
+    """(frame identity, T_w_c, camera) of the bag's frames in the NeRF's partition (all or held-out);
+    ``tr``: the bag's cam0 trajectory when the caller has already loaded it."""
     from icdc_ros.sfm.frames import load_trajectory
 
-    tr = load_trajectory(bag, "cam0", images=False)
+    tr = tr if tr is not None else load_trajectory(bag, "cam0", images=False)
     held = set(renderer.partition["held_out"])
     for name, T in zip(tr.names, tr.T_w_c):
         if frames == "held-out" and name not in held:

@@ -35,6 +35,8 @@ def write_truth_map(bags: list[Path], out: Path, per_frame: int = 300, noise_rel
     names, cams, cam_ids, frame_poses, kps, pts, tracks = [], [], [], [], [], [], []
     for b, bag in enumerate(bags):
         tr = load_trajectory(bag, "cam0", images=False)
+        if poses == "truth" and tr.T_gt is None:
+            raise ValueError(f"{bag}: no ground_truth/pose for poses='truth'")
         depth = truth_depths(bag)
         for i, (name, s) in enumerate(zip(tr.names, tr.stamps_ns)):
             D = depth[int(s)]
@@ -43,8 +45,6 @@ def write_truth_map(bags: list[Path], out: Path, per_frame: int = 300, noise_rel
             uv = np.stack([xs[sel], ys[sel]], -1).astype(np.float64)
             z = D[ys[sel], xs[sel]] * (1 + noise_rel * rng.standard_normal(len(sel)))
             Xc = tr.camera.unproject(uv, z)
-            if poses == "truth" and tr.T_gt is None:
-                raise ValueError(f"{bag}: no ground_truth/pose for poses='truth'")
             T = tr.T_gt[i] if poses == "truth" else tr.T_w_c[i]
             k = len(names)
             for j, X in enumerate(Xc @ T[:3, :3].T + T[:3, 3]):
