@@ -1,7 +1,7 @@
 """Benchmark of the dense correspondence core (800×400) and of the correspondence pipeline throughput.
 
-Side by side in one run: ``icdc_ros.correspondence.dense_correspondences`` (float32 planes, one
-grid_sample) and a straightforward torch implementation of the same maths (N×3 points: unproject,
+Side by side in one run: ``icdc_ros.correspondence.dense_correspondences`` (its default CPU pass compiled
+by numba, and its torch form — float32 planes, one grid_sample — that CUDA runs) and a straightforward torch implementation of the same maths (N×3 points: unproject,
 transform, project, grid_sample of J's depth, back-project, both tests), float32 and float64; the
 float64 reference also measures the precision lost by float32. Then the generator's throughput
 (pair selection + correspondences + atomic dataset writes) in pairs/s on a synthetic street at
@@ -80,32 +80,40 @@ def bench_core(repeat: int) -> tuple[list[str], dict]:
     T_i, T_j = street_poses([0.0, 2.0])
     Di, Dj = street_depth(cam, T_i).astype(np.float32), street_depth(cam, T_j).astype(np.float32)
     args = (Di, Dj, cam.K, cam.K, T_i, T_j)
+    dense_correspondences(*args)  # numba compiles (or loads its cache) outside the timing
     ms_fast = timeit(lambda: dense_correspondences(*args), repeat)
     ms_ref32 = timeit(lambda: reference_dense(*args), repeat)
+    ms_torch32 = timeit(lambda: dense_correspondences(*args, backend="torch"), repeat)
     ms_ref64 = timeit(lambda: reference_dense(*args, dtype=torch.float64), repeat)
-    ms_fast64 = timeit(lambda: dense_correspondences(*args, dtype=torch.float64), repeat)
-    r32 = dense_correspondences(*args)
-    r64 = dense_correspondences(*args, dtype=torch.float64)
+    ms_torch64 = timeit(lambda: dense_correspondences(*args, dtype=torch.float64, backend="torch"), repeat)
+    fast = dense_correspondences(*args)
+    r32 = dense_correspondences(*args, backend="torch")
+    r64 = dense_correspondences(*args, dtype=torch.float64, backend="torch")
     a_ref, keep_ref = reference_dense(*args, dtype=torch.float64)
-    k32, k64 = np.isfinite(r32.aflow[..., 0]), np.isfinite(r64.aflow[..., 0])
-    both = k32 & k64
-    prec = dict(max_px=float(np.abs(r32.aflow[both] - r64.aflow[both]).max()),
+    kf, k32, k64 = (np.isfinite(r.aflow[..., 0]) for r in (fast, r32, r64))
+    prec = dict(max_px=float(np.abs(r32.aflow[k32 & k64] - r64.aflow[k32 & k64]).max()),
                 flips=int((k32 != k64).sum()), kept=int(k64.sum()),
+                fast_max_px=float(np.abs(fast.aflow[kf & k64] - r64.aflow[kf & k64]).max()),
+                fast_flips=int((kf != k64).sum()),
                 ref_agree=int((keep_ref.numpy() == k64).sum()), pixels=k64.size)
     rows = [
         "| implementation (800×400, one pair) | ms / pair | × straightforward float32 |",
         "|---|---:|---:|",
-        f"| `dense_correspondences` float32 (default) | {ms_fast:.1f} | {ms_fast / ms_ref32:.2f} |",
-        f"| `dense_correspondences` float64 | {ms_fast64:.1f} | {ms_fast64 / ms_ref32:.2f} |",
+        f"| `dense_correspondences` (default on the CPU: the compiled numba pass, float64 per pixel) | "
+        f"{ms_fast:.1f} | {ms_fast / ms_ref32:.2f} |",
+        f"| `dense_correspondences` `backend=\"torch\"` float32 (the CUDA path: H×W planes, one grid_sample) | "
+        f"{ms_torch32:.1f} | {ms_torch32 / ms_ref32:.2f} |",
+        f"| `dense_correspondences` `backend=\"torch\"` float64 | {ms_torch64:.1f} | {ms_torch64 / ms_ref32:.2f} |",
         f"| straightforward torch float32 (N×3 points, grid_sample) | {ms_ref32:.1f} | 1.00 |",
         f"| straightforward torch float64 | {ms_ref64:.1f} | {ms_ref64 / ms_ref32:.2f} |",
         "",
-        f"Precision of float32 vs float64 (same code): max |Δ aflow| = {prec['max_px']:.2e} px over "
-        f"{prec['kept']} kept pixels; {prec['flips']} pixels change their keep decision "
-        f"(threshold ties); float64 core vs float64 straightforward reference: "
-        f"{prec['ref_agree']}/{prec['pixels']} identical keep decisions.",
+        f"Precision against the torch planes in float64: the compiled pass max |Δ aflow| = {prec['fast_max_px']:.2e} px, "
+        f"{prec['fast_flips']} keep decisions differ; the torch planes in float32 {prec['max_px']:.2e} px over "
+        f"{prec['kept']} kept pixels, {prec['flips']} decisions differ (threshold ties); float64 planes vs the "
+        f"float64 straightforward reference: {prec['ref_agree']}/{prec['pixels']} identical keep decisions.",
     ]
-    return rows, dict(fast_ms=ms_fast, ref32_ms=ms_ref32, ref64_ms=ms_ref64, fast64_ms=ms_fast64, **prec)
+    return rows, dict(fast_ms=ms_fast, ref32_ms=ms_ref32, ref64_ms=ms_ref64, torch32_ms=ms_torch32,
+                      torch64_ms=ms_torch64, **prec)
 
 
 def bench_throughput(sizes=((200, 100), (400, 200)), frames: int = 40) -> list[str]:

@@ -88,3 +88,40 @@ def test_bilinear_nan_aware_and_torch_input():
     assert torch.isnan(v[3]) and torch.isnan(v[4])  # touches the NaN / outside
     r = dense_correspondences(torch.full((40, 80), 5.0), torch.full((40, 80), 5.0), CAM.K, CAM.K, np.eye(4), np.eye(4))
     assert r.stats["kept"] == 3200
+
+
+def occluded_scene():
+    """A tilted plane seen by I and by a rotated, translated J, with NaN holes, a non-positive patch and an
+    occluder in J: every branch of the per-pixel pass (invalid, out of view, no target depth, loop, depth)."""
+    T_w_i = np.eye(4)
+    T_w_j = make_pose(Rotation.from_euler("xy", [2, -6], degrees=True).as_matrix(), [0.7, -0.1, 0.9])
+    n, dist = np.array([0.15, 0.05, -1.0]) / np.linalg.norm([0.15, 0.05, -1]), -7.0
+    Di, Dj = plane_depth(CAM, T_w_i, n, dist), plane_depth(CAM, T_w_j, n, dist)
+    rng = np.random.default_rng(3)
+    Di[rng.random(Di.shape) < 0.05] = np.nan
+    Dj[rng.random(Dj.shape) < 0.05] = np.nan
+    Dj[5:12, 60:70] = 0.0
+    Dj[20:35, 10:30] *= 0.6  # occluder
+    return Di, Dj, T_w_i, T_w_j
+
+
+@pytest.mark.parametrize("alpha,beta", [(2.0, 0.15), (0.5, float("inf")), (float("inf"), 0.05)])
+def test_compiled_pass_equals_the_torch_planes(alpha, beta):
+    pytest.importorskip("numba")
+    Di, Dj, T_w_i, T_w_j = occluded_scene()
+    fast = dense_correspondences(Di, Dj, CAM.K, CAM.K, T_w_i, T_w_j, alpha, beta, backend="numba", dtype=torch.float64)
+    ref = dense_correspondences(Di, Dj, CAM.K, CAM.K, T_w_i, T_w_j, alpha, beta, backend="torch", dtype=torch.float64)
+    assert fast.stats == ref.stats
+    assert min(ref.stats[k] for k in ("out_of_view", "no_target_depth", "kept")) > 0
+    assert ref.stats["loop_rejected"] + ref.stats["depth_rejected"] > 0
+    np.testing.assert_array_equal(fast.matches[:, :2], ref.matches[:, :2])
+    np.testing.assert_allclose(fast.matches[:, 2:], ref.matches[:, 2:], atol=1e-4)
+    np.testing.assert_allclose(fast.loop_err_px, ref.loop_err_px, atol=1e-4)
+    np.testing.assert_allclose(fast.depth_err_m, ref.depth_err_m, atol=1e-5)
+    np.testing.assert_array_equal(np.isnan(fast.aflow), np.isnan(ref.aflow))
+
+
+def test_backend_is_checked():
+    D = np.full((40, 80), 5.0)
+    with pytest.raises(ValueError, match="backend"):
+        dense_correspondences(D, D, CAM.K, CAM.K, np.eye(4), np.eye(4), backend="cuda")
