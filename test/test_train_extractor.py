@@ -108,6 +108,20 @@ def test_training_lowers_held_out_loss(source, oracle, homography, tmp_path):
     assert [h[0] for h in ckpt["history"]] == [0, 15]
 
 
+def test_last_step_is_validated_once(homography, tmp_path, monkeypatch):
+    """A run that ends on ``val_every`` reports that validation as its final loss instead of repeating it."""
+    from icdc_ros.features.train import Trainer
+
+    calls = []
+    validate = Trainer.validate
+    monkeypatch.setattr(Trainer, "validate", lambda self: calls.append(self.step) or validate(self))
+    cfg = {**TINY_SILK, "crop": 32, "batch": 1, "val_every": 2, "checkpoint_every": 4}
+    res = train(TrainConfig(steps=4, held_out_fraction=0.2, val_pairs=2, **cfg), [homography], tmp_path / "ckpt")
+    ckpt = torch.load(tmp_path / "ckpt" / "latest.pt", weights_only=True)
+    assert calls == [0, 2, 4] and [h[0] for h in ckpt["history"]] == [0, 2, 4]
+    assert res["final_val"] == ckpt["history"][-1][1] and res["final_val"] != ckpt["history"][0][1]
+
+
 def test_resume_continues_and_equals_an_uninterrupted_run(homography, tmp_path):
     cfg = TrainConfig(**{**TINY_SILK, "crop": 32, "batch": 1, "checkpoint_every": 2})
     a = Trainer(TrainConfig(**{**cfg.__dict__, "steps": 4}), tmp_path / "a", CorrespondenceDataset([homography])).fit()

@@ -361,14 +361,14 @@ class Trainer:
         initial = self.validate() if self.rank == 0 and self.step == 0 else None
         bar = tqdm(total=cfg.steps, initial=self.step, desc=f"train {cfg.extractor}", unit="step",
                    disable=self.rank != 0)
-        last = None
+        last, val_step, val = None, None, None
         while self.step < cfg.steps and not self._out_of_time(t0):
             res = self.train_step(self.sample_batch(self.step + 1))
             bar.update(1)
             if res:
                 bar.set_postfix(loss=f"{res['loss']:.3f}")
             if self.rank == 0 and self.step % cfg.val_every == 0:
-                val = self.validate()
+                val, val_step = self.validate(), self.step
                 if val is not None:
                     logger.info("step %d: held-out loss %.4f", self.step, val)
             if self.step % cfg.checkpoint_every == 0:
@@ -376,7 +376,8 @@ class Trainer:
                 if on_checkpoint and last:
                     on_checkpoint(last)
         bar.close()
-        final = self.validate() if self.rank == 0 else None
+        # the loss of the last step's weights: validated in the loop already when it ended on val_every
+        final = (val if val_step == self.step else self.validate()) if self.rank == 0 else None
         if last is None or last["step"] != self.step:
             last = self.save_checkpoint()
         return dict(step=self.step, initial_val=initial, final_val=final, counters=dict(self.counters),
