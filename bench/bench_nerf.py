@@ -30,7 +30,7 @@ import torch
 from icdc_ros.nerf.config import NerfConfig
 from icdc_ros.nerf.evaluate import evaluate
 from icdc_ros.nerf.testmap import write_truth_map
-from icdc_ros.nerf.train import train
+from icdc_ros.nerf.train import threads_from_env, train
 from icdc_ros.utils import cpu_model, setup_logging
 
 REPO = Path(__file__).resolve().parents[1]
@@ -122,6 +122,7 @@ def main() -> None:
     p.add_argument("--occupancy-minutes", type=float, nargs="+", default=[3.0])
     p.add_argument("--work", type=Path, default=REPO / ".cache" / "bench_nerf")
     a = p.parse_args()
+    threads_from_env()
     setup_logging()
     a.work.mkdir(parents=True, exist_ok=True)
     for poses in ("truth", "bag"):

@@ -85,7 +85,7 @@ class OnlineConfig:
     min_inliers: int = 12
     ref_spacing_m: float = 6.0             # generator's reference keyframe spacing (paper: 6 m)
     executor: str = "single"               # single | events (never multi-threaded)
-    torch_threads: int = 0                 # 0 = as loading the NeRF leaves it (ICDC_TORCH_THREADS, default 1)
+    torch_threads: int = 0                 # 0 = leave torch's count as the process set it
     idle_s: float = 10.0                   # a stage with no progress for this long after its input ended is over
 
 
@@ -229,7 +229,7 @@ def run_online_graph(train_bags: list[Path], query_bag: Path, map_bags: list[Pat
 
 
 def _torch_threads(cfg: OnlineConfig) -> None:
-    """torch's intra-op threads for the whole graph (loading NeRF blocks sets 1, ``ICDC_TORCH_THREADS``)."""
+    """torch's intra-op threads for the whole graph (``cfg.torch_threads``; 0 leaves them)."""
     if cfg.torch_threads:
         import torch
 

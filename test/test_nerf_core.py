@@ -199,6 +199,26 @@ def test_render_depth_contract_and_outside_pose(trained):
     assert np.isnan(d).all() and "block_001" in r.last_status
 
 
+def test_library_calls_leave_the_thread_count(trained, monkeypatch):
+    """Training / loading / rendering NeRFs keeps the caller's torch threads (the experiment once ran on one
+    thread after its render stage); only the verbs' entry points apply $ICDC_TORCH_THREADS."""
+    from icdc_ros.nerf.render import load_renderer
+    from icdc_ros.nerf.train import threads_from_env
+    from icdc_ros.sfm.frames import load_trajectory
+
+    root, _ = trained
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        tr = load_trajectory(BAG, images=False)
+        load_renderer(root / "nerf", "P1_sunny").render_depth(tr.T_w_c[2], tr.camera.scaled(0.25))
+        assert torch.get_num_threads() == 2
+        monkeypatch.setenv("ICDC_TORCH_THREADS", "1")
+        assert threads_from_env() == 1 and torch.get_num_threads() == (2 if torch.cuda.is_available() else 1)
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_render_and_eval_cli(trained, tmp_path):
     from icdc_ros.nerf import evaluate, render
 

@@ -20,6 +20,7 @@ import numpy as np
 
 from icdc_ros.data import bagio
 from icdc_ros.nerf.render import bag_frames, load_renderer
+from icdc_ros.nerf.train import threads_from_env
 from icdc_ros.nerf.testmap import truth_depths
 from icdc_ros.utils import InputError, atomic_path, atomic_write_text, check_output_path, logger
 
@@ -216,6 +217,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    threads_from_env()
     check_output_path(args.out, args.overwrite)
     rep = evaluate(args.nerf, args.bag, args.out, args.frames, poses=args.poses)
     a = rep["summary"]["all"]

@@ -25,7 +25,7 @@ from icdc_ros.nerf.config import NerfConfig
 from icdc_ros.nerf.field import NerfField
 from icdc_ros.nerf.normalize import SceneTransform
 from icdc_ros.nerf.sampler import OccupancyGrid
-from icdc_ros.nerf.train import camera_rays, device, render_batched
+from icdc_ros.nerf.train import camera_rays, device, render_batched, threads_from_env
 from icdc_ros.utils import InputError, atomic_write_bytes, check_output_path, logger
 
 
@@ -202,6 +202,7 @@ def render_bag(nerf_dir: Path, bag: Path, out: Path, frames: str = "all", scale:
 
 
 def run(args: argparse.Namespace) -> int:
+    threads_from_env()
     check_output_path(args.out, args.overwrite)
     render_bag(args.nerf, args.bag, args.out, args.frames, args.scale, overwrite=True)
     return 0

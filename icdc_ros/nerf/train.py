@@ -39,14 +39,23 @@ from icdc_ros.utils import InputError, logger
 
 
 def device() -> torch.device:
-    """CUDA when present; on CPU, intra-op threads = $ICDC_TORCH_THREADS (default 1): on the shared 2-core
-    machine one thread ran a training step 4-10x faster than two (OpenMP spinning under contention)."""
+    """CUDA when present, else the CPU. No side effect on torch's thread count: that is the process's
+    choice (its entry point calls :func:`threads_from_env`; ``icdc experiment`` and the main job set theirs)."""
+    return torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
+
+
+def threads_from_env() -> int:
+    """For the NeRF verbs' and the depth_renderer node's processes: on CPU, torch intra-op threads =
+    $ICDC_TORCH_THREADS (default 1: on the shared 2-core machine one thread ran a training step 4–10×
+    faster than two, OpenMP spinning under contention). Returns the count. Only process entry points
+    call it: a library call that changed it would slow every later stage of its caller (it once left
+    ``icdc experiment`` on one thread after its NeRF render stage)."""
     import os
 
-    if torch.cuda.is_available():
-        return torch.device("cuda")
-    torch.set_num_threads(max(1, int(os.environ.get("ICDC_TORCH_THREADS", "1"))))
-    return torch.device("cpu")
+    n = max(1, int(os.environ.get("ICDC_TORCH_THREADS", "1")))
+    if not torch.cuda.is_available():
+        torch.set_num_threads(n)
+    return n
 
 
 # --- rays --------------------------------------------------------------------------------------------
@@ -461,6 +470,7 @@ def load_config(path: Path | None) -> NerfConfig:
 
 
 def run(args: argparse.Namespace) -> int:
+    threads_from_env()
     if args.minutes <= 0 or args.steps < 0:
         raise InputError("--minutes must be > 0 and --steps >= 0")
     if args.holdout_every < 0 or args.holdout_every == 1:

@@ -90,6 +90,9 @@ class DepthRendererNode(Node):
 
 def main(args=None) -> None:
     """``ros2 run icdc_ros depth_renderer --ros-args --params-file config/depth_renderer.yaml``."""
+    from icdc_ros.nerf.train import threads_from_env
+
+    threads_from_env()
     run_node(DepthRendererNode, args, default_executor="events")
 
 
