@@ -279,9 +279,10 @@ def dense_correspondences(depth_i, depth_j, K_i, K_j, T_w_i, T_w_j, alpha_px: fl
             for M, v in ((A_ji, b_ji), (A_ij, b_ij)))
     H, W = Di.shape
     Hj, Wj = Dj.shape
-    kernels = _numba_kernel() if backend != "torch" and Di.device.type == "cpu" else None
+    compiled = backend != "torch" and Di.device.type == "cpu" and dtype in (torch.float32, torch.float64)
+    kernels = _numba_kernel() if compiled else None
     if backend == "numba" and kernels is None:
-        raise ValueError("backend: 'numba' needs numba installed and CPU depth maps")
+        raise ValueError("backend: 'numba' needs numba installed, CPU depth maps and dtype float32 or float64")
     if kernels is not None:
         AB = [np.concatenate([M, v[:, None]], 1) for M, v in ((A_ji, b_ji), (A_ij, b_ij))]
         aflow, matches, loop_err, depth_err, counts = _dense_numba(
