@@ -467,7 +467,7 @@ def _spin_graph(trajs: dict[str, Path], query_bag: Path, map_bags: list[Path], n
             nodes.append(tr)
             return tr
 
-        _torch_threads(cfg)  # after the renderers loaded their blocks
+        _torch_threads(cfg)
         ex = make_executor(cfg.executor)
         for n in nodes:
             ex.add_node(n)

@@ -22,7 +22,7 @@ pixel); J's depth and its validity mask are sampled in one ``grid_sample`` call 
 contributing neighbour is NaN); matches are gathered once from the final mask.
 
 On the CPU (``backend="auto"`` with numba installed) the same maths runs as one compiled pass over the
-pixels instead (``_dense_kernel``): each row of I on its own thread, each pixel computed in float64
+pixels instead (``_numba_kernel``): each row of I on its own thread, each pixel computed in float64
 registers from its depth to both tests, with early exits for invalid, out-of-view and depth-less
 pixels, so no H×W temporary is ever written (the torch form writes ~40 of them). On CUDA, or with
 ``backend="torch"``, the torch planes above run.
@@ -275,8 +275,7 @@ def dense_correspondences(depth_i, depth_j, K_i, K_j, T_w_i, T_w_j, alpha_px: fl
     A_ji = Kj @ T_j_i[:3, :3] @ np.linalg.inv(Ki)
     A_ij = Ki @ T_i_j[:3, :3] @ np.linalg.inv(Kj)
     b_ji, b_ij = Kj @ T_j_i[:3, 3], Ki @ T_i_j[:3, 3]
-    A, B = (torch.as_tensor(np.concatenate([M, v[:, None]], 1), device=device, dtype=dtype)
-            for M, v in ((A_ji, b_ji), (A_ij, b_ij)))
+    AB = [np.concatenate([M, v[:, None]], 1) for M, v in ((A_ji, b_ji), (A_ij, b_ij))]  # [A_ji | b_ji], [A_ij | b_ij]
     H, W = Di.shape
     Hj, Wj = Dj.shape
     compiled = backend != "torch" and Di.device.type == "cpu" and dtype in (torch.float32, torch.float64)
@@ -284,11 +283,11 @@ def dense_correspondences(depth_i, depth_j, K_i, K_j, T_w_i, T_w_j, alpha_px: fl
     if backend == "numba" and kernels is None:
         raise ValueError("backend: 'numba' needs numba installed, CPU depth maps and dtype float32 or float64")
     if kernels is not None:
-        AB = [np.concatenate([M, v[:, None]], 1) for M, v in ((A_ji, b_ji), (A_ij, b_ij))]
         aflow, matches, loop_err, depth_err, counts = _dense_numba(
             kernels, np.ascontiguousarray(Di.detach().numpy()), np.ascontiguousarray(Dj.detach().numpy()), *AB,
             alpha_px, beta_m)
         return _result(aflow, matches, loop_err, depth_err, counts, H * W)
+    A, B = (torch.as_tensor(M, device=device, dtype=dtype) for M in AB)
     with torch.no_grad():
         r0, r1, r2 = _ray_planes(A[:, :3], H, W)
         zj = Di * r2 + A[2, 3]               # z of I's point in J
