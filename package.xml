@@ -25,8 +25,8 @@
   <exec_depend>python3-tqdm</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <!-- Not in rosdep's default keys: installed with pip from requirements.txt (torch==2.13.0,
-       pycolmap, poselib, rosbags, mcap, mcap-ros2-support, safetensors, numba: optional, the
-       correspondence core falls back to torch without it). -->
+       pycolmap, pyceres (the map BA's pose priors), poselib, rosbags, mcap, mcap-ros2-support,
+       safetensors, numba: optional, the correspondence core falls back to torch without it). -->
 
   <test_depend>python3-pytest</test_depend>
 

@@ -65,20 +65,24 @@ def test_refine_map_layout_and_quality(map_dir, place):
     assert len(read_poses_txt(pair_dirs[0] / "poses.txt")) == 24
 
 
-@pytest.mark.xfail(reason="issue 3 gap: at 192×96 the visual constraints are weaker than the GNSS (3 cm/axis) and "
-                          "the VIO; with 6 anchors even a perfect shape could not halve it (see bench/NOTES_maps.md)",
-                   strict=True)
-def test_refinement_halves_median_position_error(map_dir):
-    t = json.loads((map_dir / "joint" / "report.json").read_text())["truth"]
-    assert t["median_position_ratio"] <= 0.5
+def test_refinement_cuts_the_position_error_on_the_small_place(map_dir):
+    """192×96, 2 × 12 frames, 6 anchors: the priors BA (anchor poses, VIO steps) cuts the median
+    position error to ×0.76 (fixed anchors: ×1.5) — not in half: with 6 anchors and ~60 keypoint
+    observations per image the GNSS noise cannot average out that far (the 400 px place below halves it)."""
+    rep = json.loads((map_dir / "joint" / "report.json").read_text())
+    assert rep["refinement"]["anchors"] == "priors"
+    t = rep["truth"]
+    assert t["median_position_ratio"] < 0.85
+    assert t["after"]["rotation_deg"]["median"] < 0.1
 
 
-def test_priors_refinement_cuts_the_position_error_at_400px(tmp_path_factory):
-    """From 320 px width on, ``--anchors auto`` ties the poses to the GNSS and VIO positions by priors:
-    three 24-frame trajectories at 400×200 (before ≈ 4.2 cm median; priors ×0.75, fixed anchors ×1.2)."""
+def test_refinement_halves_median_position_error(tmp_path_factory):
+    """Issue 3: refinement cuts the median position error at least in half on synthetic data — three
+    50-frame trajectories at 400×200 over 100 m, 33 anchors (before 3.8 cm median; priors ×0.46, fixed
+    anchors ×1.14; the default preset's 3 × 100 frames: ×0.45)."""
     from icdc_ros.data.synth import generate
     from icdc_ros.data.synth.domains import PlaceSpec, Preset, TrajectorySpec
-    p = Preset("t400", 400, 200, 24, 48.0, rate_hz=5.0, stereo=False,
+    p = Preset("t400", 400, 200, 50, 100.0, rate_hz=5.0, stereo=False,
                places=(PlaceSpec("P1", "straight", tuple(TrajectorySpec(d) for d in ("sunny", "overcast", "dusk"))),))
     bags = sorted((generate(tmp_path_factory.mktemp("synth400") / "s", p, seed=0, supersample=1) / "bags" / "P1").iterdir())
     out = tmp_path_factory.mktemp("map400") / "m"
@@ -87,56 +91,57 @@ def test_priors_refinement_cuts_the_position_error_at_400px(tmp_path_factory):
     assert rep["refinement"]["anchors"] == "priors"
     t = rep["truth"]
     assert t["before"]["position_m"]["median"] > 0.03
-    assert t["median_position_ratio"] < 0.85
-    assert t["after"]["rotation_deg"]["median"] < 0.15
+    assert t["median_position_ratio"] <= 0.5
+    assert t["after"]["rotation_deg"]["median"] < 0.1
 
 
-def _line_model(n: int = 8):
-    """A pycolmap model of ``n`` cameras along x (a straight drive) with points around them."""
+def test_pose_priors_follow_the_importer_and_colmap_conventions():
+    """The priors BA's residuals vanish at the importer's poses (absolute priors on the anchors, relative
+    priors on the VIO steps, in COLMAP's cam_from_world convention), and a GNSS anchor pulled off its
+    prior by 10 σ comes back; no relative prior joins two anchors."""
+    import pyceres  # noqa: F401
+    import pycolmap.cost_functions as cf
+    from scipy.spatial.transform import Rotation
     from icdc_ros.geometry.camera import PinholeCamera
-    from icdc_ros.geometry.poses import make_pose
+    from icdc_ros.geometry.poses import invert, make_pose
     from icdc_ros.sfm import triangulate as tri
-    from icdc_ros.data.synth.trajectories import R_BODY_CAM
+    from icdc_ros.sfm.refine import Frames, MapConfig, pose_priors
+    rng = np.random.default_rng(1)
+    n = 8
+    T = np.stack([make_pose(Rotation.from_rotvec(rng.normal(0, 0.05, 3)).as_matrix(), [2.0 * i, rng.normal(), 1.5])
+                  for i in range(n)])
+    anchor = np.zeros(n, bool)
+    anchor[[0, 1, 4, 7]] = True
     cam = PinholeCamera(400, 200, 250.0, 250.0, 199.5, 99.5)
-    rng = np.random.default_rng(0)
-    T = np.stack([make_pose(R_BODY_CAM, [2.0 * i, 0.05 * np.sin(i), 1.5 + 0.01 * i]) for i in range(n)])
-    X = np.c_[rng.uniform(0, 2 * n + 20, 200), rng.uniform(-8, 8, 200), rng.uniform(0, 6, 200)]
+    fr = Frames([f"A/cam0/{i}" for i in range(n)], ["A"] * n, [cam] * n, [1] * n, T, anchor, None)
+    absolute, relative = pose_priors(fr, MapConfig())
+    assert [p.index for p in absolute] == [0, 1, 4, 7]
+    assert [(r.i, r.j) for r in relative] == [(1, 2), (2, 3), (3, 4), (4, 5), (5, 6), (6, 7)]  # not (0, 1)
+    for r in relative:
+        blocks = [np.r_[Rotation.from_matrix(invert(T[k])[:3, :3]).as_quat(), invert(T[k])[:3, 3]] for k in (r.i, r.j)]
+        problem = pyceres.Problem()
+        problem.add_residual_block(cf.RelativePosePriorCost(np.eye(6), tri._rigid(r.T_i_j)), None, blocks)
+        assert np.abs(problem.evaluate_residuals()).max() < 1e-9
+    # a model with points seen by every camera; anchor 4 moved 0.3 m (10 σ) before the BA
+    X = np.c_[rng.uniform(0, 2 * n + 20, 150), rng.uniform(-8, 8, 150), rng.uniform(0, 6, 150)]
     kps, tracks = [[] for _ in range(n)], []
-    for j, x in enumerate(X):
+    for x in X:
         tr = []
         for i in range(n):
-            xc = np.linalg.inv(T[i]) @ np.r_[x, 1.0]
+            xc = invert(T[i]) @ np.r_[x, 1.0]
             if xc[2] > 1:
                 tr.append((i, len(kps[i])))
                 kps[i].append(cam.K[:2, :2] @ (xc[:2] / xc[2]) + cam.K[:2, 2])
         tracks.append(np.array(tr))
     keep = [k for k, tr in enumerate(tracks) if len(tr) >= 2]
-    rec = tri.build_reconstruction([f"c{i}" for i in range(n)], [cam] * n, [1] * n, T,
-                                   [np.array(k).reshape(-1, 2) for k in kps], X[keep], [tracks[k] for k in keep])
-    return rec, T
-
-
-def test_restore_orientation_turns_only_about_the_anchor_line():
-    """Position priors cannot see a roll about a straight drive: restore_orientation undoes such a
-    roll about the anchors' line and leaves the anchors where they are (a turn about their centroid,
-    as before, moved them by centimetres)."""
-    from scipy.spatial.transform import Rotation
-    from icdc_ros.sfm import triangulate as tri
-    rec, T = _line_model()
-    A = T[:, :3, 3]
-    c = A.mean(0)
-    R = Rotation.from_rotvec(np.radians([3.0, 0.0, 0.0])).as_matrix()  # roll about the drive (x)
-    rec.transform(pycolmap.Sim3d(1.0, pycolmap.Rotation3d(R), c - R @ c))
-    angle = tri.restore_orientation(rec, T, A)
-    assert angle == pytest.approx(3.0, abs=0.05)
-    T2 = tri.poses_of(rec, len(T))
-    assert np.abs(T2[:, :3, 3] - A).max() < 0.01
-    np.testing.assert_allclose(T2[:, :3, :3], T[:, :3, :3], atol=2e-3)
-    # a pitch (observable by the priors) is left alone: only the twist about the line is undone
-    rec, T = _line_model()
-    Rp = Rotation.from_rotvec(np.radians([0.0, 1.0, 0.0])).as_matrix()
-    rec.transform(pycolmap.Sim3d(1.0, pycolmap.Rotation3d(Rp), c - Rp @ c))
-    assert tri.restore_orientation(rec, T, A) < 0.05
+    T0 = T.copy()
+    T0[4, :3, 3] += [0.0, 0.3, 0.0]
+    rec = tri.build_reconstruction(fr.names, [cam] * n, [1] * n, T0, [np.array(k).reshape(-1, 2) for k in kps],
+                                   X[keep], [tracks[k] for k in keep])
+    st = tri.bundle_adjust_pose_priors(rec, absolute, relative, keypoint_sigma_px=0.3)
+    assert st.residuals > 0
+    T1 = tri.poses_of(rec, n)
+    assert np.linalg.norm(T1[:, :3, 3] - T[:, :3, 3], axis=1).max() < 0.01
 
 
 def test_refine_map_refuses_overwrite_and_bad_bag(map_dir, place, tmp_path):

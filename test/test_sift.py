@@ -35,6 +35,25 @@ def test_sift_shift_moves_keypoints_and_matches():
     np.testing.assert_allclose(np.median(d, axis=0), [5.0, 3.0], atol=0.05)
 
 
+def test_sift_keypoints_sit_on_the_blob_centres():
+    """Pixel centres at integers, no localisation bias: OpenCV's default ×2 upscale of the first octave
+    shifts every keypoint by +0.25 px in x and y (a principal-point error for SfM); the extractor uses
+    the precise upscale."""
+    H, W = 160, 200
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+    rng = np.random.default_rng(0)
+    centres = np.array([(cx + rng.uniform(-0.5, 0.5), cy + rng.uniform(-0.5, 0.5))
+                        for cy in range(20, H - 10, 30) for cx in range(20, W - 10, 30)])
+    img = sum(np.exp(-((xx - x0) ** 2 + (yy - y0) ** 2) / (2 * 2.0 ** 2)) for x0, y0 in centres)
+    img = (img / img.max() * 200 + 20).astype(np.uint8)
+    kp = build_extractor("sift").extract(img)["keypoints"].astype(np.float64)
+    d = np.linalg.norm(kp[:, None] - centres[None], axis=2)
+    near = d.min(1) < 1.5
+    assert near.sum() >= len(centres)
+    offset = kp[near] - centres[d.argmin(1)[near]]
+    assert np.abs(offset.mean(0)).max() < 0.03 and offset.std(0).max() < 0.05
+
+
 def test_sift_no_features_and_rgb():
     ex = build_extractor("sift")
     f = ex.extract(np.full((64, 64), 128, np.uint8))

@@ -32,7 +32,8 @@ class SiftExtractor:
     def __init__(self, max_keypoints: int = 4096, contrast_threshold: float = 0.01, root: bool = True):
         self.max_keypoints = int(max_keypoints)
         self.root = root
-        self._sift = cv2.SIFT_create(nfeatures=max(0, self.max_keypoints), contrastThreshold=contrast_threshold)
+        self._sift = cv2.SIFT_create(nfeatures=max(0, self.max_keypoints), contrastThreshold=contrast_threshold,
+                                     enable_precise_upscale=True)
 
     def _pack(self, kps, desc) -> dict[str, np.ndarray]:
         n = len(kps)

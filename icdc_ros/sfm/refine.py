@@ -8,23 +8,25 @@ features (``--extractor``, SIFT by default; R2D2 by name) → covisible pairs fr
 mutual-NN matching (``features.matching``) + a robust essential-matrix check → tracks →
 triangulation with the poses fixed → bundle adjustment (reprojection error, Cauchy loss).
 
-GNSS anchoring (``--anchors``, measured in bench/NOTES_maps.md):
+GNSS anchoring (``--anchors``, measured in bench/RESULTS_refine.md):
 
-* ``priors``: every pose free; the GNSS anchors' positions are Gaussian priors of σ = ``gnss_sigma_m``
-  and the VIO-placed frames' importer positions weaker ones (``vio_sigma_m``; pycolmap's pose-prior
-  BA), the reprojection residuals weighed by ``keypoint_sigma_px``, so the anchors' independent GNSS
-  noise averages out through the visual shape. pycolmap's priors are position-only and its Sim3
-  pre-alignment is degenerate about the line of a straight drive's anchors (it rolled the model by
-  up to 8°), so after each BA the model is turned back about that line — the twist only
-  (``triangulate.restore_orientation``).
-* ``fixed`` holds the GNSS anchor frames constant and refines the VIO-placed frames and the points.
+* ``priors``: every pose free, tied by Gaussian priors to what the importer knows — each GNSS anchor's
+  pose (σ ``gnss_sigma_m`` per axis on the centre, ``gnss_sigma_deg`` on the orientation), and the
+  importer's motion between consecutive frames of a trajectory (the VIO, σ ``vio_rel_sigma`` of the
+  step length per axis on the translation, ``vio_rel_sigma_deg_per_m`` on the rotation; none between
+  two anchors, whose relative pose is GNSS noise), the reprojection residuals weighed by
+  ``keypoint_sigma_px`` — COLMAP's absolute and relative pose-prior costs in pycolmap's Ceres problem.
+  The anchors' independent GNSS noise averages out through the visual shape and the VIO chain.
+  The VIO σ are the importer's measured step errors (bench/bench_refine.py, on the synthetic drives:
+  0.42 % of the step, 0.0115°/m per axis). Optionally (``vio_sigma_m``) the VIO-placed frames'
+  positions are priors too (off by default: they are functions of the anchors and the VIO).
+* ``fixed`` holds the GNSS anchor frames constant and refines the VIO-placed frames and the points
+  (anchors keep their GNSS noise and pass it on: ×1.5–2 the importer's error on the synthetic places).
 * ``aligned``: free BA (gauge held), then one similarity fitted to all anchor positions.
-* ``auto`` (default): ``priors`` from 320 px image width on, else ``fixed``. Below that the visual
-  constraints are weaker than the GNSS and the VIO (at 200×100 the priors BA turned the cameras by
-  0.34° median against 0.17° with fixed anchors); from 400×200 on ``priors`` cuts the position error
-  (×0.60 on three 50-frame trajectories) where ``fixed`` adds to it (×1.1), because fixed anchors
-  keep their GNSS noise and pass it on. pycolmap's own Python BA has no rotation or relative-pose
-  (VIO) priors.
+* ``auto`` (default): ``priors`` with ≥ 3 anchors, else ``fixed``.
+
+``upsample`` 2 (SIFT on ×2 resized images: 4× the keypoints at 200×100, 5× the extraction + matching
+time) helps some small places and not others (bench/RESULTS_refine.md); off by default.
 
 The paper matched with SuperPoint + SuperGlue and refined featuremetrically (PixSfM); neither is
 available offline, so this is SIFT (or R2D2) + reprojection-error BA.
@@ -54,7 +56,7 @@ from icdc_ros.features.h5io import write_features, write_matches
 from icdc_ros.features.matching import match_numpy
 from icdc_ros.features.registry import DEFAULT_EXTRACTOR, REGISTRY, build_extractor
 from icdc_ros.geometry.pairs import nearest_pairs, write_pairs_txt
-from icdc_ros.geometry.poses import umeyama_alignment
+from icdc_ros.geometry.poses import invert, umeyama_alignment
 from icdc_ros.sfm import triangulate as tri
 from icdc_ros.sfm.frames import Trajectory, load_trajectory
 from icdc_ros.sfm.report import map_report, report_markdown
@@ -76,10 +78,12 @@ class MapConfig:
     threshold_px: float = 1.5
     anchors: str = "auto"  # 'auto' | 'priors' | 'fixed' | 'aligned' (see the module docstring)
     gnss_sigma_m: float = 0.03  # GNSS position noise per axis, for --anchors priors
-    vio_sigma_m: float | None = 0.03  # priors: the VIO-placed frames' importer positions, σ per axis (None: free)
+    gnss_sigma_deg: float = 0.15  # GNSS orientation noise per axis
+    vio_rel_sigma: float = 0.0042  # VIO step translation σ per axis, as a fraction of the step (measured)
+    vio_rel_sigma_deg_per_m: float = 0.0115  # VIO step rotation σ per axis per metre (measured)
+    vio_sigma_m: float | None = None  # priors: the VIO-placed frames' importer positions, σ per axis (None: none)
     keypoint_sigma_px: float = 0.3  # keypoint noise per axis (SIFT at the truth, synthetic): weighs reprojection vs priors
-    auto_priors_min_width: int = 320  # --anchors auto: priors from this image width on, else fixed
-    upsample: float = 1.0  # images resized by this before extraction (SIFT on ≤ 256 px images: 2)
+    upsample: float = 1.0  # images resized by this before extraction
     seed: int = 0
 
 
@@ -105,9 +109,9 @@ class Frames:
 def extract_all(trajs: list[Trajectory], cfg: MapConfig) -> dict[str, dict[str, np.ndarray]]:
     ex = build_extractor(cfg.extractor, cfg.weights, max_keypoints=cfg.max_keypoints)
     feats = {}
+    up = cfg.upsample
     for t in trajs:
         for name, img in tqdm(list(zip(t.names, t.images)), desc=f"extract {t.traj}", unit="img", leave=False):
-            up = cfg.upsample
             f = ex.extract(cv2.resize(img, None, fx=up, fy=up, interpolation=cv2.INTER_CUBIC) if up != 1 else img)
             if up != 1:  # back to the original pixels (centres at integers: x = (x' + 0.5) / s − 0.5)
                 f["keypoints"] = ((f["keypoints"] + 0.5) / up - 0.5).astype(np.float32)
@@ -141,11 +145,29 @@ def match_and_verify(pairs: list[tuple[str, str]], feats: dict, K: dict[str, np.
     return out, rejected
 
 
-def resolve_anchor_mode(cfg: MapConfig, cameras: list) -> str:
-    """``cfg.anchors`` with ``auto`` resolved by the narrowest camera (see the module docstring)."""
+def resolve_anchor_mode(cfg: MapConfig, n_anchors: int) -> str:
+    """``cfg.anchors`` with ``auto`` resolved: priors with ≥ 3 anchors, else fixed (see the module docstring)."""
     if cfg.anchors != "auto":
         return cfg.anchors
-    return "priors" if min(c.width for c in cameras) >= cfg.auto_priors_min_width else "fixed"
+    return "priors" if n_anchors >= 3 else "fixed"
+
+
+def pose_priors(fr: Frames, cfg: MapConfig) -> tuple[list[tri.PosePrior], list[tri.RelativePosePrior]]:
+    """The ``priors`` mode's priors from the importer's poses (see the module docstring). A step's σ
+    scales with its length, taken as at least 0.5 m (a standing vehicle's VIO is not exact either)."""
+    absolute = [tri.PosePrior(i, fr.T_init[i], cfg.gnss_sigma_m, np.radians(cfg.gnss_sigma_deg))
+                for i in np.flatnonzero(fr.is_anchor)]
+    if cfg.vio_sigma_m is not None:
+        absolute += [tri.PosePrior(i, fr.T_init[i], cfg.vio_sigma_m) for i in np.flatnonzero(~fr.is_anchor)]
+    relative = []
+    for i in range(len(fr.names) - 1):
+        if fr.traj[i] != fr.traj[i + 1] or (fr.is_anchor[i] and fr.is_anchor[i + 1]):
+            continue
+        T_i_j = invert(fr.T_init[i]) @ fr.T_init[i + 1]
+        d = max(float(np.linalg.norm(T_i_j[:3, 3])), 0.5)
+        relative.append(tri.RelativePosePrior(i, i + 1, T_i_j, cfg.vio_rel_sigma * d,
+                                              np.radians(cfg.vio_rel_sigma_deg_per_m * d)))
+    return absolute, relative
 
 
 def build_map(fr: Frames, feats: dict, verified: dict, cfg: MapConfig) -> tuple[pycolmap.Reconstruction, np.ndarray, dict]:
@@ -160,28 +182,24 @@ def build_map(fr: Frames, feats: dict, verified: dict, cfg: MapConfig) -> tuple[
     log: dict = {"tracks": len(tracks), "stages": []}
     T = fr.T_init.copy()
     rec = None
-    mode = resolve_anchor_mode(cfg, fr.cameras)
+    mode = resolve_anchor_mode(cfg, len(anchors))
     priors = mode == "priors" and len(anchors) >= 3
     aligned = mode == "aligned" and len(anchors) >= 3  # both need 3 anchors, else anchors stay fixed
     log["anchors"] = "priors" if priors else ("aligned" if aligned else "fixed")
-    if cfg.vio_sigma_m is None:
-        prior_idx, prior_sigma = anchors, np.full(len(anchors), cfg.gnss_sigma_m)
-    else:
-        prior_idx = np.arange(len(fr.names))
-        prior_sigma = np.where(fr.is_anchor, cfg.gnss_sigma_m, cfg.vio_sigma_m)
+    if priors:
+        absolute, relative = pose_priors(fr, cfg)
+        log["priors"] = {"absolute": len(absolute), "relative": len(relative)}
     for thr in (4.0, 2.0):  # triangulate, BA, filter; again re-triangulated from the refined poses
         X, kept = tri.triangulate_tracks(tracks, kps, fr.cameras, T, max_reproj_px=thr)
         rec = tri.build_reconstruction(fr.names, fr.cameras, fr.camera_ids, T, kps, X, kept)
-        extra = {}
-        if priors:  # every pose free, GNSS anchor positions (and VIO-placed ones, weaker) as priors
-            st = tri.bundle_adjust_priors(rec, prior_idx, fr.T_init[prior_idx, :3, 3], prior_sigma / cfg.keypoint_sigma_px)
-            extra["orientation_gauge_deg"] = tri.restore_orientation(rec, fr.T_init, fr.T_init[anchors, :3, 3])
+        if priors:
+            st = tri.bundle_adjust_pose_priors(rec, absolute, relative, cfg.keypoint_sigma_px)
         else:
             st = tri.bundle_adjust(rec, anchors)
         removed = tri.filter_observations(rec, thr)
         T = tri.poses_of(rec, len(fr.names))
         log["stages"].append({"stage": f"anchors_{'priors' if priors else 'fixed'}_{thr:g}px", "points": rec.num_points3D(),
-                              "removed_obs": removed, **extra, **asdict(st)})
+                              "removed_obs": removed, **asdict(st)})
     if aligned:
         fixed = pycolmap.Reconstruction(rec)
         st = tri.bundle_adjust(rec, fix_gauge=True)
@@ -226,9 +244,11 @@ def main(bags: list[Path], out: Path, pairs_too: bool = False, gnss_only: bool =
     check_output_path(out, overwrite)
     if cfg.anchors not in ("auto", "aligned", "fixed", "priors"):
         raise InputError(f"--anchors must be auto, priors, fixed or aligned, not {cfg.anchors!r}")
-    if not (cfg.gnss_sigma_m > 0 and cfg.upsample > 0 and cfg.keypoint_sigma_px > 0
+    if not (min(cfg.gnss_sigma_m, cfg.gnss_sigma_deg, cfg.vio_rel_sigma, cfg.vio_rel_sigma_deg_per_m,
+                cfg.keypoint_sigma_px, cfg.upsample) > 0
             and (cfg.vio_sigma_m is None or cfg.vio_sigma_m > 0)):
-        raise InputError("--gnss-sigma-m, --vio-sigma-m, --keypoint-sigma-px and --upsample must be positive")
+        raise InputError("--gnss-sigma-m/-deg, --vio-rel-sigma, --vio-rel-sigma-deg-per-m, --vio-sigma-m, "
+                         "--keypoint-sigma-px and --upsample must be positive")
     t0 = time.perf_counter()
     trajs = [load_trajectory(b, anchors_only=gnss_only) for b in tqdm(bags, desc="read bags", unit="bag", leave=False)]
     if len({t.traj for t in trajs}) != len(trajs):
@@ -269,12 +289,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-distance-m", type=float, default=15.0, help="pair distance limit (camera centres)")
     parser.add_argument("--max-angle-deg", type=float, default=45.0, help="pair viewing-direction limit")
     parser.add_argument("--anchors", default="auto", choices=("auto", "priors", "fixed", "aligned"),
-                        help="GNSS anchors as position priors (pycolmap pose-prior BA), held fixed in BA, or free BA "
-                             "aligned onto them by one similarity; auto: priors from 320 px image width on, else fixed")
-    parser.add_argument("--gnss-sigma-m", type=float, default=0.03, help="GNSS position σ per axis (--anchors priors)")
-    parser.add_argument("--vio-sigma-m", type=float, default=0.03,
-                        help="σ per axis of the VIO-placed frames' position priors (--anchors priors; 0: none)")
-    parser.add_argument("--keypoint-sigma-px", type=float, default=0.3,
+                        help="GNSS anchor poses and VIO steps as priors of a free BA, anchors held fixed in BA, or "
+                             "free BA aligned onto them by one similarity; auto: priors with >= 3 anchors")
+    d = MapConfig()
+    parser.add_argument("--gnss-sigma-m", type=float, default=d.gnss_sigma_m, help="GNSS position σ per axis (priors)")
+    parser.add_argument("--gnss-sigma-deg", type=float, default=d.gnss_sigma_deg, help="GNSS orientation σ per axis")
+    parser.add_argument("--vio-rel-sigma", type=float, default=d.vio_rel_sigma,
+                        help="σ per axis of a VIO step's translation, as a fraction of the step length")
+    parser.add_argument("--vio-rel-sigma-deg-per-m", type=float, default=d.vio_rel_sigma_deg_per_m,
+                        help="σ per axis of a VIO step's rotation, degrees per metre of the step")
+    parser.add_argument("--vio-sigma-m", type=float, default=0.0,
+                        help="σ per axis of position priors on the VIO-placed frames (0: none, the default)")
+    parser.add_argument("--keypoint-sigma-px", type=float, default=d.keypoint_sigma_px,
                         help="keypoint noise per axis, weighs the reprojection residuals against the priors")
     parser.add_argument("--upsample", type=float, default=1.0, help="resize images by this before extraction")
     parser.add_argument("--seed", type=int, default=0, help="seed of the robust estimators")
@@ -285,7 +311,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = MapConfig(extractor=args.extractor, weights=args.weights, max_keypoints=args.max_keypoints,
                     k_intra=args.k_intra, k_inter=args.k_inter, max_distance_m=args.max_distance_m,
                     max_angle_deg=args.max_angle_deg, anchors=args.anchors, gnss_sigma_m=args.gnss_sigma_m,
-                    vio_sigma_m=args.vio_sigma_m or None, keypoint_sigma_px=args.keypoint_sigma_px,
+                    gnss_sigma_deg=args.gnss_sigma_deg, vio_rel_sigma=args.vio_rel_sigma,
+                    vio_rel_sigma_deg_per_m=args.vio_rel_sigma_deg_per_m, vio_sigma_m=args.vio_sigma_m or None, keypoint_sigma_px=args.keypoint_sigma_px,
                     upsample=args.upsample, seed=args.seed)
     main(args.bags, args.out, args.pairs_too, args.gnss_only, cfg, args.overwrite)
     return 0

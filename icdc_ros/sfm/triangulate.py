@@ -11,7 +11,6 @@ from typing import Mapping, Sequence
 
 import numpy as np
 import pycolmap
-from scipy.spatial.transform import Rotation
 
 from icdc_ros.geometry.camera import PinholeCamera
 from icdc_ros.geometry.poses import invert, make_pose
@@ -184,44 +183,64 @@ def bundle_adjust(rec: pycolmap.Reconstruction, constant_images: Sequence[int] =
     return _solve(pycolmap.create_default_bundle_adjuster(opts, cfg, rec), rec)
 
 
-def bundle_adjust_priors(rec: pycolmap.Reconstruction, prior_images: Sequence[int], positions: np.ndarray,
-                         sigma_m: float | Sequence[float], loss: str = "cauchy", loss_scale_px: float = 1.0,
-                         max_iterations: int = 100) -> BAStats:
-    """BA with every pose free and the camera centres of images ``prior_images`` (indices) tied to
-    ``positions`` (K×3, world, m) by Gaussian position priors of σ = ``sigma_m`` per axis (one for
-    all, or one per prior image) (pycolmap's pose-prior BA; reprojection residuals in px, unit
-    weight, so σ is in metres per pixel of keypoint noise). pycolmap first aligns the model to the
-    priors by a similarity (≈ identity when the model already lives in their frame)."""
-    sig = np.broadcast_to(np.asarray(sigma_m, np.float64), (len(prior_images),))
-    priors = [pycolmap.PosePrior(position=np.asarray(x, np.float64), position_covariance=np.eye(3) * s ** 2,
-                                 coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN,
-                                 corr_data_id=rec.image(int(i) + 1).data_id)
-              for i, x, s in zip(prior_images, positions, sig)]
-    adjuster = pycolmap.create_pose_prior_bundle_adjuster(_ba_options(loss, loss_scale_px, max_iterations),
-                                                          pycolmap.PosePriorBundleAdjustmentOptions(),
-                                                          _ba_config(rec), priors, rec)
+@dataclass(frozen=True)
+class PosePrior:
+    """A Gaussian prior on the pose of image ``index``: its T_w_c ``T`` with σ ``sigma_m`` per axis on
+    the camera centre and σ ``sigma_rad`` per axis on the orientation (None: position only)."""
+    index: int
+    T: np.ndarray
+    sigma_m: float
+    sigma_rad: float | None = None
+
+
+@dataclass(frozen=True)
+class RelativePosePrior:
+    """A Gaussian prior on the motion between images ``i`` and ``j``: ``T_i_j`` (camera j in camera i's
+    frame, = inv(T_w_i) @ T_w_j) with σ ``sigma_m`` per axis on its translation, ``sigma_rad`` on its rotation."""
+    i: int
+    j: int
+    T_i_j: np.ndarray
+    sigma_m: float
+    sigma_rad: float
+
+
+def _rigid(T_c_w: np.ndarray) -> pycolmap.Rigid3d:
+    return pycolmap.Rigid3d(pycolmap.Rotation3d(T_c_w[:3, :3]), T_c_w[:3, 3])
+
+
+def bundle_adjust_pose_priors(rec: pycolmap.Reconstruction, priors: Sequence[PosePrior],
+                              relative: Sequence[RelativePosePrior] = (), keypoint_sigma_px: float = 1.0,
+                              loss: str = "cauchy", loss_scale_px: float = 1.0, max_iterations: int = 100) -> BAStats:
+    """BA with every pose free, tied to absolute pose priors (GNSS) and relative pose priors (VIO
+    motion between images) — COLMAP's own ``AbsolutePosePriorCost`` / ``RelativePosePriorCost`` added
+    to pycolmap's Ceres problem (through pyceres), on the same pose parameter blocks as the
+    reprojection residuals. The reprojection residuals are in pixels with unit weight, so every prior
+    covariance is divided by ``keypoint_sigma_px``² (the keypoint noise per axis): the whole cost is
+    then the negative log-likelihood up to one factor. With rotation priors the gauge is fixed by the
+    priors alone (position-only priors leave a roll about a straight drive's line free)."""
+    import pyceres  # noqa: F401  (registers the cost-function type pycolmap's cost functions return)
+    import pycolmap.cost_functions as cf
+
+    adjuster = pycolmap.create_default_ceres_bundle_adjuster(_ba_options(loss, loss_scale_px, max_iterations),
+                                                            _ba_config(rec), rec)
+    problem = adjuster.problem
+    scale = 1.0 / keypoint_sigma_px ** 2
+
+    def block(i: int) -> np.ndarray:  # the rig_from_world (quaternion xyzw + translation) block of image i
+        return rec.frame(rec.image(int(i) + 1).frame_id).rig_from_world.params
+
+    for p in priors:
+        if p.sigma_rad is None:
+            cost = cf.AbsolutePosePositionPriorCost(np.eye(3) * p.sigma_m ** 2 * scale, np.asarray(p.T[:3, 3], np.float64))
+        else:  # residual order: rotation (3), then translation (3)
+            cov = np.diag([p.sigma_rad ** 2] * 3 + [p.sigma_m ** 2] * 3) * scale
+            cost = cf.AbsolutePosePriorCost(cov, _rigid(invert(p.T)))
+        problem.add_residual_block(cost, None, [block(p.index)])
+    for r in relative:
+        cov = np.diag([r.sigma_rad ** 2] * 3 + [r.sigma_m ** 2] * 3) * scale
+        problem.add_residual_block(cf.RelativePosePriorCost(cov, _rigid(np.asarray(r.T_i_j, np.float64))), None,
+                                   [block(r.i), block(r.j)])
     return _solve(adjuster, rec)
-
-
-def restore_orientation(rec: pycolmap.Reconstruction, T_ref: np.ndarray, anchor_positions: np.ndarray) -> float:
-    """Undo the roll that position priors cannot see: with (near-)collinear anchors, as on a straight
-    drive, the model may rotate freely about the anchors' line. Rotate it about that line (its
-    principal direction through the anchors' centroid) by the twist of the mean orientation
-    difference to ``T_ref`` (N×4×4 T_w_c of images 1…N) about the line's direction — only that
-    component: the others are observed through the priors, and rotating about the centroid would
-    move the anchors off them (a 0.5° turn is 20 cm at 25 m). Returns the applied angle (deg)."""
-    A = np.asarray(anchor_positions, np.float64)
-    c = A.mean(0)
-    axis = np.linalg.svd(A - c)[2][0] if len(A) >= 2 else np.array([1.0, 0.0, 0.0])
-    T = poses_of(rec, len(T_ref))
-    dR = Rotation.from_matrix(np.einsum("nij,nkj->nik", T_ref[:, :3, :3], T[:, :3, :3])).mean()
-    q = dR.as_quat()  # x, y, z, w: twist about ``axis`` = the quaternion's projection onto it
-    twist = np.r_[axis * (q[:3] @ axis), q[3]]
-    if np.linalg.norm(twist) < 1e-12:
-        return 0.0
-    R = Rotation.from_quat(twist / np.linalg.norm(twist)).as_matrix()
-    rec.transform(pycolmap.Sim3d(1.0, pycolmap.Rotation3d(R), c - R @ c))
-    return float(np.degrees(Rotation.from_matrix(R).magnitude()))
 
 
 def filter_observations(rec: pycolmap.Reconstruction, max_reproj_px: float) -> int:
