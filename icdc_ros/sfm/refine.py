@@ -21,7 +21,7 @@ GNSS anchoring (``--anchors``, measured in bench/RESULTS_refine.md):
   0.42 % of the step, 0.0115°/m per axis). Optionally (``vio_sigma_m``) the VIO-placed frames'
   positions are priors too (off by default: they are functions of the anchors and the VIO).
 * ``fixed`` holds the GNSS anchor frames constant and refines the VIO-placed frames and the points
-  (anchors keep their GNSS noise and pass it on: ×1.5–2 the importer's error on the synthetic places).
+  (anchors keep their GNSS noise and pass it on: ×1.1–1.8 the importer's error on the synthetic places).
 * ``aligned``: free BA (gauge held), then one similarity fitted to all anchor positions.
 * ``auto`` (default): ``priors`` with ≥ 3 anchors, else ``fixed``.
 
