@@ -40,6 +40,30 @@ def test_mutual_check_ratio_and_distance():
     assert m0.tolist() == [0, -1]
 
 
+def test_equals_brute_force_mutual_nn_and_stays_one_to_one():
+    """The mutual check (a row's best against its column's maximum) gives exactly the argmax-both-ways
+    definition on random descriptors, with and without the ratio test; duplicated descriptors (exact
+    ties) still give one-to-one matches."""
+    g = torch.Generator().manual_seed(3)
+    for n0, n1 in ((150, 220), (300, 90)):
+        d0 = torch.nn.functional.normalize(torch.randn(32, n0, generator=g), dim=0)
+        d1 = torch.nn.functional.normalize(torch.cat([d0[:, : n1 // 2] + 0.3 * torch.randn(32, n1 // 2, generator=g),
+                                                      torch.randn(32, n1 - n1 // 2, generator=g)], 1), dim=0)
+        sim = d0.T @ d1
+        for ratio in (None, 0.9):
+            m0, _ = mutual_nn_match(d0, d1, ratio=ratio)
+            for i in range(n0):
+                j = int(sim[i].argmax())
+                ok = int(sim[:, j].argmax()) == i
+                if ratio is not None:
+                    top = sim[i].topk(2).values
+                    ok &= bool((2 - 2 * top[0]).clamp_min(0).sqrt() <= ratio * (2 - 2 * top[1]).clamp_min(0).sqrt())
+                assert int(m0[i]) == (j if ok else -1)
+    d1 = torch.nn.functional.normalize(torch.randn(16, 6, generator=g), dim=0)
+    m0, _ = mutual_nn_match(torch.cat([d1, d1], 1), d1)  # every descriptor twice in image 0
+    assert m0[:6].tolist() == list(range(6)) and (m0[6:] == -1).all()
+
+
 def test_batched_equals_single_and_empty_inputs():
     d0, d1 = torch.stack([_descs(50, seed=s) for s in range(3)]), torch.stack([_descs(60, seed=9 + s) for s in range(3)])
     mb, sb = mutual_nn_match(d0, d1, ratio=0.95)
