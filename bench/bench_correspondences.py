@@ -32,7 +32,7 @@ import torch.nn.functional as F
 from icdc_ros.correspondence import dense_correspondences
 from icdc_ros.correspondence.quality import street_depth, street_poses
 from icdc_ros.geometry import PinholeCamera
-from icdc_ros.utils import cpu_model
+from icdc_ros.utils import cpu_model, median_ms
 
 
 def reference_dense(depth_i, depth_j, K_i, K_j, T_w_i, T_w_j, alpha_px=2.0, beta_m=0.15, dtype=torch.float32):
@@ -65,27 +65,17 @@ def reference_dense(depth_i, depth_j, K_i, K_j, T_w_i, T_w_j, alpha_px=2.0, beta
     return aflow, keep.reshape(H, W)
 
 
-def timeit(fn, repeat: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(times))
-
-
 def bench_core(repeat: int) -> tuple[list[str], dict]:
     cam = PinholeCamera(800, 400, 400.0, 400.0, 399.5, 199.5)
     T_i, T_j = street_poses([0.0, 2.0])
     Di, Dj = street_depth(cam, T_i).astype(np.float32), street_depth(cam, T_j).astype(np.float32)
     args = (Di, Dj, cam.K, cam.K, T_i, T_j)
     dense_correspondences(*args)  # numba compiles (or loads its cache) outside the timing
-    ms_fast = timeit(lambda: dense_correspondences(*args), repeat)
-    ms_ref32 = timeit(lambda: reference_dense(*args), repeat)
-    ms_torch32 = timeit(lambda: dense_correspondences(*args, backend="torch"), repeat)
-    ms_ref64 = timeit(lambda: reference_dense(*args, dtype=torch.float64), repeat)
-    ms_torch64 = timeit(lambda: dense_correspondences(*args, dtype=torch.float64, backend="torch"), repeat)
+    ms_fast = median_ms(lambda: dense_correspondences(*args), repeat)
+    ms_ref32 = median_ms(lambda: reference_dense(*args), repeat)
+    ms_torch32 = median_ms(lambda: dense_correspondences(*args, backend="torch"), repeat)
+    ms_ref64 = median_ms(lambda: reference_dense(*args, dtype=torch.float64), repeat)
+    ms_torch64 = median_ms(lambda: dense_correspondences(*args, dtype=torch.float64, backend="torch"), repeat)
     fast = dense_correspondences(*args)
     r32 = dense_correspondences(*args, backend="torch")
     r64 = dense_correspondences(*args, dtype=torch.float64, backend="torch")

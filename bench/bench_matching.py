@@ -8,15 +8,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
-import time
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 
 from icdc_ros.features.matching import mutual_nn_match
-from icdc_ros.utils import cpu_model
+from icdc_ros.utils import cpu_model, median_ms
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -30,16 +28,6 @@ def argmax_form(d0: torch.Tensor, d1: torch.Tensor, ratio: float) -> torch.Tenso
     dist = (2 - 2 * top).clamp_min(0).sqrt()
     keep &= dist[:, 0] <= ratio * dist[:, 1]
     return torch.where(keep, nn0[:, 0], -1)
-
-
-def median_ms(fn, repeat: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times) * 1e3
 
 
 def main() -> None:

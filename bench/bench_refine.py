@@ -62,12 +62,9 @@ def calibration_row(label: str, trajs) -> str:
             f"{np.sqrt(np.mean(er ** 2) / 3):.4f} | {rel_r:.4f} |")
 
 
-CALIBRATION: list[str] = []
-
-
-def evaluate(label: str, bags: list[Path], cfg: MapConfig) -> list[str]:
+def evaluate(label: str, bags: list[Path], cfg: MapConfig) -> tuple[list[str], str]:
+    """(result rows of every mode, the VIO step calibration row) of one place."""
     trajs = [load_trajectory(b) for b in bags]
-    CALIBRATION.append(calibration_row(label, trajs))
     fr = Frames.of(trajs)
     t0 = time.perf_counter()
     feats = extract_all(trajs, cfg)
@@ -91,7 +88,7 @@ def evaluate(label: str, bags: list[Path], cfg: MapConfig) -> list[str]:
         rows.append(f"| | {name} | {np.median(p):.3f} / {np.percentile(p, 90):.3f} | ×{np.median(p) / np.median(p0):.2f} | "
                     f"{np.median(r):.3f} / {np.percentile(r, 90):.3f} | {dt:.0f} s |")
         print(rows[-1], flush=True)
-    return rows
+    return rows, calibration_row(label, trajs)
 
 
 def main() -> None:
@@ -100,13 +97,14 @@ def main() -> None:
     ap.add_argument("--upsample", type=float, default=1.0, help="MapConfig.upsample (SIFT on resized images)")
     args = ap.parse_args()
     cfg = MapConfig(upsample=args.upsample)
-    rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for label, shape in (("test place", (2, 12, 192, 96)), ("400 px place", (3, 24, 400, 200)),
-                             ("400 px place, longer", (3, 50, 400, 200))):
-            rows += evaluate(label, synthetic_place(Path(tmp) / label.replace(" ", "_"), *shape), cfg)
+        results = [evaluate(label, synthetic_place(Path(tmp) / label.replace(" ", "_"), *shape), cfg)
+                   for label, shape in (("test place", (2, 12, 192, 96)), ("400 px place", (3, 24, 400, 200)),
+                                        ("400 px place, longer", (3, 50, 400, 200)))]
     if not args.skip_sample and (ROOT / "bags" / "P1").is_dir():
-        rows += evaluate("committed sample P1", sorted(p for p in (ROOT / "bags" / "P1").iterdir() if p.is_dir()), cfg)
+        results.append(evaluate("committed sample P1", sorted(p for p in (ROOT / "bags" / "P1").iterdir() if p.is_dir()), cfg))
+    rows = [row for place_rows, _ in results for row in place_rows]
+    calibration = [c for _, c in results]
     text = "\n".join([
         "# Map refinement vs the truth (bench/bench_refine.py)", "",
         f"Machine: {cpu_model()}. Default MapConfig (SIFT ×{args.upsample:g}, "
@@ -118,7 +116,7 @@ def main() -> None:
         "Calibration of the VIO step σ (`MapConfig.vio_rel_sigma`, `vio_rel_sigma_deg_per_m`): the importer's "
         "motion between consecutive frames against the truth's, rms per axis.", "",
         "| place | steps | median step m | translation cm | per step length | rotation ° | rotation °/m |",
-        "|---|---|---|---|---|---|---|", *CALIBRATION, ""])
+        "|---|---|---|---|---|---|---|", *calibration, ""])
     (HERE / "RESULTS_refine.md").write_text(text)
     print(text)
 

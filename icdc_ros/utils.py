@@ -83,6 +83,20 @@ def check_output_path(path: Path, overwrite: bool) -> None:
         raise InputError(f"output {path} exists; pass --overwrite to replace it")
 
 
+def median_ms(fn, repeat: int) -> float:
+    """Median wall time of ``fn()`` in milliseconds over ``repeat`` calls, after one warm-up call (benchmarks)."""
+    import statistics
+    import time
+
+    fn()
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
 def cpu_model() -> str:
     """The CPU's model name (from /proc/cpuinfo), for the machine line of reports and benchmarks."""
     import platform

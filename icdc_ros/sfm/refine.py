@@ -312,7 +312,7 @@ def run(args: argparse.Namespace) -> int:
                     k_intra=args.k_intra, k_inter=args.k_inter, max_distance_m=args.max_distance_m,
                     max_angle_deg=args.max_angle_deg, anchors=args.anchors, gnss_sigma_m=args.gnss_sigma_m,
                     gnss_sigma_deg=args.gnss_sigma_deg, vio_rel_sigma=args.vio_rel_sigma,
-                    vio_rel_sigma_deg_per_m=args.vio_rel_sigma_deg_per_m, vio_sigma_m=args.vio_sigma_m or None, keypoint_sigma_px=args.keypoint_sigma_px,
-                    upsample=args.upsample, seed=args.seed)
+                    vio_rel_sigma_deg_per_m=args.vio_rel_sigma_deg_per_m, vio_sigma_m=args.vio_sigma_m or None,
+                    keypoint_sigma_px=args.keypoint_sigma_px, upsample=args.upsample, seed=args.seed)
     main(args.bags, args.out, args.pairs_too, args.gnss_only, cfg, args.overwrite)
     return 0
