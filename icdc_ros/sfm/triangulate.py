@@ -96,6 +96,11 @@ def triangulate_tracks(tracks: Sequence[np.ndarray], keypoints: Sequence[np.ndar
     return (np.array(pts).reshape(-1, 3), kept)
 
 
+def _rigid(T_c_w: np.ndarray) -> pycolmap.Rigid3d:
+    """pycolmap's cam_from_world of a 4×4 camera-from-world matrix."""
+    return pycolmap.Rigid3d(pycolmap.Rotation3d(T_c_w[:3, :3]), T_c_w[:3, 3])
+
+
 def build_reconstruction(names: Sequence[str], cameras: Sequence[PinholeCamera], camera_ids: Sequence[int],
                          T_w_c: np.ndarray, keypoints: Sequence[np.ndarray], points: np.ndarray,
                          tracks: Sequence[np.ndarray]) -> pycolmap.Reconstruction:
@@ -107,10 +112,9 @@ def build_reconstruction(names: Sequence[str], cameras: Sequence[PinholeCamera],
             model="PINHOLE", width=c.width, height=c.height, params=[c.fx, c.fy, c.cx + 0.5, c.cy + 0.5],
             camera_id=int(cid)))
     for i, (name, T) in enumerate(zip(names, T_w_c)):
-        Tc = invert(T)
         image = pycolmap.Image(name=name, keypoints=np.asarray(keypoints[i], np.float64) + 0.5,
                                camera_id=int(camera_ids[i]), image_id=i + 1)
-        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(Tc[:3, :3]), Tc[:3, 3]))
+        rec.add_image_with_trivial_frame(image, _rigid(invert(T)))
     for X, tr in zip(points, tracks):
         track = pycolmap.Track()
         for i, k in tr:
@@ -204,10 +208,6 @@ class RelativePosePrior:
     sigma_rad: float
 
 
-def _rigid(T_c_w: np.ndarray) -> pycolmap.Rigid3d:
-    return pycolmap.Rigid3d(pycolmap.Rotation3d(T_c_w[:3, :3]), T_c_w[:3, 3])
-
-
 def bundle_adjust_pose_priors(rec: pycolmap.Reconstruction, priors: Sequence[PosePrior],
                               relative: Sequence[RelativePosePrior] = (), keypoint_sigma_px: float = 1.0,
                               loss: str = "cauchy", loss_scale_px: float = 1.0, max_iterations: int = 100) -> BAStats:
@@ -229,17 +229,19 @@ def bundle_adjust_pose_priors(rec: pycolmap.Reconstruction, priors: Sequence[Pos
     def block(i: int) -> np.ndarray:  # the rig_from_world (quaternion xyzw + translation) block of image i
         return rec.frame(rec.image(int(i) + 1).frame_id).rig_from_world.params
 
+    def cov6(sigma_rad: float, sigma_m: float) -> np.ndarray:  # residual order: rotation (3), then translation (3)
+        return np.diag([sigma_rad ** 2] * 3 + [sigma_m ** 2] * 3) * scale
+
     for p in priors:
         if p.sigma_rad is None:
             cost = cf.AbsolutePosePositionPriorCost(np.eye(3) * p.sigma_m ** 2 * scale, np.asarray(p.T[:3, 3], np.float64))
-        else:  # residual order: rotation (3), then translation (3)
-            cov = np.diag([p.sigma_rad ** 2] * 3 + [p.sigma_m ** 2] * 3) * scale
-            cost = cf.AbsolutePosePriorCost(cov, _rigid(invert(p.T)))
+        else:
+            cost = cf.AbsolutePosePriorCost(cov6(p.sigma_rad, p.sigma_m), _rigid(invert(p.T)))
         problem.add_residual_block(cost, None, [block(p.index)])
     for r in relative:
-        cov = np.diag([r.sigma_rad ** 2] * 3 + [r.sigma_m ** 2] * 3) * scale
-        problem.add_residual_block(cf.RelativePosePriorCost(cov, _rigid(np.asarray(r.T_i_j, np.float64))), None,
-                                   [block(r.i), block(r.j)])
+        problem.add_residual_block(cf.RelativePosePriorCost(cov6(r.sigma_rad, r.sigma_m),
+                                                            _rigid(np.asarray(r.T_i_j, np.float64))),
+                                   None, [block(r.i), block(r.j)])
     return _solve(adjuster, rec)
 
 
