@@ -83,6 +83,36 @@ def test_crossing_depth_interpolated_inside_interval():
     assert math.isnan(float(depth))                     # not absorbed → NaN
 
 
+def test_termination_spread_zero_on_a_wall_and_ln3_over_sigma_in_fog():
+    """The depth between the 0.25 and 0.75 opacity crossings: < 1 cm for a wall (density 1e4 from 10.37 m),
+    ln 3 / σ for a homogeneous fog of density σ (opacity 1 − e^{−σ(t − t0)}), NaN when never opaque."""
+    from icdc_ros.nerf.sampler import termination_spread
+
+    edges = torch.linspace(0.5, 40, 257)[None].double()
+    one = torch.ones(1, dtype=torch.float64)
+    t0 = 10.37
+    frac = ((edges[:, 1:] - t0) / (edges[:, 1:] - edges[:, :-1])).clamp(0, 1)
+    assert float(termination_spread(1e4 * frac, edges, one)) < 0.01
+    assert float(termination_spread(0.5 * frac, edges, one)) == pytest.approx(math.log(3) / 0.5, rel=1e-6)
+    assert math.isnan(float(termination_spread(0.001 * frac, edges, one)))   # 0.75 never reached by 40 m
+
+
+def test_distortion_loss_equals_the_double_sum_and_prefers_one_surface():
+    from icdc_ros.nerf.sampler import distortion_loss
+
+    g = torch.Generator().manual_seed(0)
+    edges = torch.sort(torch.rand(4, 17, generator=g, dtype=torch.float64) * 99 + 0.5, -1)[0]
+    w = torch.rand(4, 16, generator=g, dtype=torch.float64) / 16
+    s = torch.log(edges / 0.5) / math.log(100 / 0.5)
+    m, ds = 0.5 * (s[:, 1:] + s[:, :-1]), s[:, 1:] - s[:, :-1]
+    brute = ((w[:, :, None] * w[:, None, :] * (m[:, :, None] - m[:, None, :]).abs()).sum((1, 2))
+             + (w ** 2 * ds).sum(-1) / 3).mean()
+    assert float(distortion_loss(edges, w, 0.5, 100.0)) == pytest.approx(float(brute), rel=1e-12)
+    one = torch.zeros_like(w)
+    one[:, 8] = w.sum(-1)                                  # the same opacity in a single interval
+    assert float(distortion_loss(edges, one, 0.5, 100.0)) < float(brute)
+
+
 def _reference_hash_grid(g: HashGrid, u: torch.Tensor) -> torch.Tensor:
     """Instant-NGP's encoding written plainly (int64, one corner at a time): the spec of HashGrid."""
     from icdc_ros.nerf.field import PRIMES
@@ -191,6 +221,9 @@ def test_render_depth_contract_and_outside_pose(trained):
     d = r.render_depth(tr.T_w_c[2], cam)
     assert d.shape == (cam.height, cam.width) and d.dtype == np.float32
     assert np.isfinite(d).mean() > 0.3 and np.nanmedian(d) > 1.0
+    spread = r.render(tr.T_w_c[2], cam)["depth_spread"]     # 0.25 → 0.75 opacity: ≥ 0, NaN where not opaque
+    assert spread.shape == d.shape and (spread[np.isfinite(spread)] >= 0).all()
+    assert not np.isfinite(spread[np.isnan(d)]).any()
     far = tr.T_w_c[2].copy()
     far[:3, 3] += [1000.0, 0, 0]
     d = r.render_depth(far, cam)

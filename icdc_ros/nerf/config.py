@@ -41,6 +41,7 @@ class NerfConfig:
     prop_max_res: int = 512
     prop_hidden: int = 16
     interlevel_weight: float = 1.0    # the proposal's weights must bound the field's (mip-NeRF 360 L_prop)
+    distortion_weight: float = 0.0    # mip-NeRF 360 L_dist on every ray: compact, opaque surfaces
     n_fine: int = 32                  # importance samples per ray (these carry the gradients)
     n_naive: int = 64
     near_m: float = 0.5

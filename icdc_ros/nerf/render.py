@@ -61,7 +61,8 @@ class BlockModel:
         return cls(Block.from_dict(man["block"]), man, cfg, SceneTransform.from_dict(man["transform"]), field, grid)
 
     def render(self, T_w_c: np.ndarray, camera: PinholeCamera) -> dict[str, np.ndarray]:
-        """depth (crossing), depth_expected (H×W float32 metres), rgb (H×W×C float32 in [0, 1])."""
+        """depth (crossing), depth_expected, depth_spread (0.25 to 0.75 crossing; H×W float32 metres), rgb
+        (H×W×C float32 in [0, 1])."""
         uv = camera.pixel_grid().reshape(-1, 2)
         o, d = camera_rays(np.asarray(T_w_c, np.float64), camera, uv, self.tf)
         dev = next(self.field.parameters()).device
@@ -70,6 +71,7 @@ class BlockModel:
         H, W = camera.height, camera.width
         return {"depth": out["depth"].cpu().numpy().reshape(H, W).astype(np.float32),
                 "depth_expected": out["depth_expected"].cpu().numpy().reshape(H, W).astype(np.float32),
+                "depth_spread": out["depth_spread"].cpu().numpy().reshape(H, W).astype(np.float32),
                 "rgb": out["rgb"].cpu().numpy().reshape(H, W, -1).astype(np.float32)}
 
 

@@ -21,6 +21,7 @@ Depth (``depth``): the z-depth where the accumulated opacity first reaches ``opa
 interpolated exactly inside its interval for piecewise-constant density:
 t = e_i + ln(T_i / (1 − thr)) / (σ_i |d_n|); NaN when the ray is not absorbed. ``depth_expected`` is
 the weighted mean depth Σ w_i t_i / Σ w_i (NaN where Σ w_i < thr), reported for comparison.
+``depth_spread`` (rendering only): the depth between the 0.25 and 0.75 crossings, the NeRF's confidence.
 """
 from __future__ import annotations
 
@@ -145,22 +146,40 @@ def _sample_pdf(edges: torch.Tensor, w: torch.Tensor, n: int, stratified: bool) 
     return e0 + f * (e1 - e0)
 
 
+def transmittance(sigma: torch.Tensor, edges: torch.Tensor, dn: torch.Tensor):
+    """(density per metre of z, transmittance before and after each interval) of R×K intervals."""
+    sig = sigma * dn[:, None]
+    T_incl = torch.exp(-torch.cumsum(sig * (edges[:, 1:] - edges[:, :-1]), -1))
+    T = torch.cat([torch.ones_like(T_incl[:, :1]), T_incl[:, :-1]], -1)
+    return sig, T, T_incl
+
+
 def composite(sigma: torch.Tensor, edges: torch.Tensor, dn: torch.Tensor, thr: float):
     """Weights and crossing depth of intervals [edges_i, edges_i+1] with densities sigma (R×K)."""
-    dt = edges[:, 1:] - edges[:, :-1]
-    tau = sigma * dt * dn[:, None]
-    alpha = 1 - torch.exp(-tau)
-    T_incl = torch.exp(-torch.cumsum(tau, -1))
-    T = torch.cat([torch.ones_like(T_incl[:, :1]), T_incl[:, :-1]], -1)
-    w = T * alpha
+    sig, T, T_incl = transmittance(sigma, edges, dn)
+    w = T * (1 - torch.exp(-sig * (edges[:, 1:] - edges[:, :-1])))
+    return w, crossing(sig, edges, T, T_incl, thr)
+
+
+def crossing(sig: torch.Tensor, edges: torch.Tensor, T: torch.Tensor, T_incl: torch.Tensor, thr: float) -> torch.Tensor:
+    """z-depth where the accumulated opacity first reaches thr (NaN where it never does), exact for a
+    piecewise-constant density sig (per metre of z) with transmittance T before / T_incl after each interval."""
     crossed = T_incl <= 1 - thr
     has = crossed.any(-1)
     i = torch.argmax(crossed.int(), -1, keepdim=True)
-    Ti, si = T.gather(1, i), sigma.gather(1, i) * dn[:, None]
+    Ti, si = T.gather(1, i), sig.gather(1, i)
     s = (torch.log(Ti.clamp_min(1e-12) / (1 - thr)) / si.clamp_min(1e-12)).clamp_min(0)
-    s = torch.minimum(s, dt.gather(1, i))
-    depth = torch.where(has, (edges.gather(1, i) + s).squeeze(1), torch.full_like(has, float("nan"), dtype=edges.dtype))
-    return w, depth
+    s = torch.minimum(s, (edges[:, 1:] - edges[:, :-1]).gather(1, i))
+    return torch.where(has, (edges.gather(1, i) + s).squeeze(1), torch.full_like(has, float("nan"), dtype=edges.dtype))
+
+
+def termination_spread(sigma: torch.Tensor, edges: torch.Tensor, dn: torch.Tensor, lo: float = 0.25,
+                       hi: float = 0.75) -> torch.Tensor:
+    """Depth between the lo and hi accumulated-opacity crossings of each ray (metres; NaN where the ray
+    never reaches hi): ~0 on an opaque surface, large for a semi-transparent smear whose 0.5 crossing
+    (the rendered depth) is ill-defined — the NeRF's own confidence in its depth."""
+    sig, T, T_incl = transmittance(sigma, edges, dn)
+    return crossing(sig, edges, T, T_incl, hi) - crossing(sig, edges, T, T_incl, lo)
 
 
 def render_rays(field: NerfField, grid: OccupancyGrid | None, cfg: NerfConfig, o_n: torch.Tensor, d_n: torch.Tensor,
@@ -213,6 +232,8 @@ def render_rays(field: NerfField, grid: OccupancyGrid | None, cfg: NerfConfig, o
     expected = torch.where(acc >= cfg.opacity_threshold, expected, torch.full_like(expected, math.nan))
     out = {"depth": depth, "depth_expected": expected, "rgb": color, "acc": acc, "weights": w, "edges": edges,
            "mids": mids}
+    if not train:
+        out["depth_spread"] = termination_spread(sigma.detach(), edges, dn)
     if cfg.sampler == "proposal":
         out.update(prop_edges=ce, prop_weights=prop_w)
     return out
@@ -228,3 +249,19 @@ def interlevel_loss(edges: torch.Tensor, w: torch.Tensor, prop_edges: torch.Tens
     hi = torch.searchsorted(prop_edges.contiguous(), edges[:, 1:].contiguous(), right=False).clamp(0, prop_w.shape[1])
     bound = cw.gather(1, hi) - cw.gather(1, lo)
     return (torch.clamp(w - bound, min=0) ** 2 / (w + 1e-7)).sum(-1).mean()
+
+
+def distortion_loss(edges: torch.Tensor, w: torch.Tensor, near: float, far: float) -> torch.Tensor:
+    """mip-NeRF 360's L_dist over each ray's weights, with the intervals in s = log(t/near) / log(far/near)
+    ∈ [0, 1] (scale-free, as the log-spaced proposal): Σ_ij w_i w_j |m_i − m_j| + ⅓ Σ_i w_i² Δs_i, in O(n)
+    by prefix sums. It is smallest when each ray's weight sits in one short interval: an opaque surface
+    instead of a semi-transparent smear (whose 0.5-opacity crossing lies behind the surface)."""
+    s = torch.log(edges.clamp_min(near) / near) / math.log(far / near)
+    m = 0.5 * (s[:, 1:] + s[:, :-1])
+    ds = s[:, 1:] - s[:, :-1]
+    wm = w * m
+    cw = torch.cumsum(w, -1) - w        # Σ_{j<i} w_j
+    cwm = torch.cumsum(wm, -1) - wm     # Σ_{j<i} w_j m_j
+    cross = 2 * (w * (m * cw - cwm)).sum(-1)
+    return (cross + (w ** 2 * ds).sum(-1) / 3).mean()
+

@@ -34,7 +34,7 @@ from icdc_ros.nerf.field import NerfField
 from icdc_ros.nerf.inputs import (Frames, bag_digest, find_model, load_frames, model_digest,
                                   read_map_observations)
 from icdc_ros.nerf.normalize import SceneTransform, drop_far_points, fit_transform, share_inside_box
-from icdc_ros.nerf.sampler import OccupancyGrid, interlevel_loss, render_rays
+from icdc_ros.nerf.sampler import OccupancyGrid, distortion_loss, interlevel_loss, render_rays
 from icdc_ros.utils import InputError, logger
 
 
@@ -132,7 +132,7 @@ def depth_losses(out: dict, z: torch.Tensor, cfg: NerfConfig) -> tuple[torch.Ten
 @torch.no_grad()
 def render_batched(field, grid, cfg, o, d, chunk: int = 8192) -> dict[str, torch.Tensor]:
     outs = [render_rays(field, grid, cfg, o[s:s + chunk], d[s:s + chunk], train=False) for s in range(0, len(o), chunk)]
-    return {k: torch.cat([x[k] for x in outs]) for k in ("depth", "depth_expected", "rgb", "acc")}
+    return {k: torch.cat([x[k] for x in outs]) for k in ("depth", "depth_expected", "depth_spread", "rgb", "acc")}
 
 
 def keypoint_error(field, grid, cfg, kr: RaySet, n: int = 2000, seed: int = 0) -> tuple[float, float]:
@@ -216,6 +216,8 @@ def train_run(cfg: NerfConfig, fr: Frames, idx: list[int], kps, tf: SceneTransfo
         if "prop_weights" in out:
             loss = loss + cfg.interlevel_weight * interlevel_loss(out["edges"], out["weights"], out["prop_edges"],
                                                                   out["prop_weights"])
+        if cfg.distortion_weight > 0:
+            loss = loss + cfg.distortion_weight * distortion_loss(out["edges"], out["weights"], cfg.near_m, cfg.far_m)
         if not torch.isfinite(loss):
             bar.close()
             raise RunFailed(f"loss became {loss.item()} at step {step}")
