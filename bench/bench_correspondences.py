@@ -15,6 +15,10 @@ With ``--nerf NERF_DIR`` (block NeRFs from ``icdc train-nerf``, rendered on the 
 measured, beside true depth, and the section is appended to ``--out``:
 
     .venv/bin/python bench/bench_correspondences.py --nerf-depth DIR --map MAP_DIR --out bench/RESULTS_correspondences.md
+
+``--ab`` adds the α/β variants; with ``--nerf``, ``--spread TAU...`` adds NeRF depth kept only where the ray's
+0.25–0.75 opacity spread is ≤ TAU · depth (the NeRF's confidence); ``--first N`` keeps the pairs among the
+first N frames of each trajectory.
 """
 from __future__ import annotations
 
@@ -228,21 +232,61 @@ def quality(png_dir: Path) -> list[str]:
     return rows
 
 
-def quality_learned(png_dir: Path, nerf: Path | None, nerf_depth: Path | None, map_dir: Path | None,
-                    alphas_betas, first: int | None = None) -> tuple[list[str], dict]:
-    """Quality of NeRF depth (α/β table) and sparse-map depth on the sample pairs, beside true depth (the oracle)."""
+class NerfRenders:
+    """Each frame's NeRF depth and termination spread (0.25 to 0.75 opacity), rendered once; ``depth(tau)``
+    is a depth function with the pixels whose spread exceeds tau · depth set invalid (tau = None: all)."""
+
+    def __init__(self, nerf: Path):
+        self.nerf, self.renderers, self.done = nerf, {}, {}
+
+    def render(self, f):
+        from icdc_ros.nerf.render import load_renderer
+
+        if f.name not in self.done:
+            if f.traj not in self.renderers:
+                self.renderers[f.traj] = load_renderer(self.nerf, f.traj)
+            out = self.renderers[f.traj].render(np.asarray(f.T_w_c, np.float64), f.camera, f.name)
+            nan = np.full((f.camera.height, f.camera.width), np.nan, np.float32)
+            self.done[f.name] = (out["depth"], out["depth_spread"]) if out is not None else (nan, nan)
+        return self.done[f.name]
+
+    def depth(self, tau: float | None):
+        def fn(f):
+            d, spread = self.render(f)
+            if tau is not None:
+                d = np.where(np.nan_to_num(spread, nan=np.inf) <= tau * d, d, np.nan).astype(np.float32)
+            return d, f.camera
+        return fn
+
+
+def quality_learned(png: Path, nerf: Path | None, nerf_depth: Path | None, map_dir: Path | None,
+                    alphas_betas, first: int | None = None, spreads: tuple = ()) -> tuple[list[str], dict]:
+    """Quality of NeRF depth (α/β table; with ``spreads``, also NeRF depth kept only where its termination
+    spread is ≤ tau · depth) and sparse-map depth on the sample pairs, beside true depth (the oracle)."""
     from icdc_ros.correspondence.quality import quality_table
-    from icdc_ros.correspondence.sources import DenseDepthSource, FileDepth, NerfDepth, SparseMapSource
+    from icdc_ros.correspondence.sources import (EDGE_RATIO, DenseDepthSource, FileDepth, SparseMapSource,
+                                                 drop_depth_edges)
 
     pairs = sample_pairs(first=first)
     intra = sum(a.traj == b.traj for a, b in pairs)
     srcs: dict = {"true depth (oracle)": lambda a, b: DenseDepthSource("truth", None, a, b)}
     nerf_fn = None
-    if nerf is not None or nerf_depth is not None:
-        nerf_fn = memo_depth(FileDepth(nerf_depth) if nerf_depth is not None else NerfDepth(nerf))
-        srcs["NeRF depth"] = lambda a, b: DenseDepthSource("nerf", nerf_fn, a, b)
+    renders = NerfRenders(nerf) if nerf is not None and nerf_depth is None else None
+    if nerf_depth is not None:
+        nerf_fn = memo_depth(FileDepth(nerf_depth))
+    elif renders is not None:
+        nerf_fn = renders.depth(None)
+    if nerf_fn is not None:   # as icdc correspondences --source nerf:DIR (depth edges dropped), and without
+        srcs[f"NeRF depth (edge filter {EDGE_RATIO:g})"] = lambda a, b: DenseDepthSource(
+            "nerf", nerf_fn, a, b, edge_ratio=EDGE_RATIO)
+        srcs["NeRF depth, no edge filter"] = lambda a, b: DenseDepthSource("nerf", nerf_fn, a, b)
+    for tau in spreads if renders is not None else ():
+        srcs[f"NeRF depth (edge filter), spread ≤ {tau:g} · depth"] = (
+            lambda t: lambda a, b: DenseDepthSource("nerf", renders.depth(t), a, b, edge_ratio=EDGE_RATIO))(tau)
     t0 = time.perf_counter()
-    rows = quality_table(pairs, srcs, alphas_betas)
+    rows = []
+    for k, (name, make) in enumerate(srcs.items()):   # the α/β variants for the oracle and the default NeRF row
+        rows += quality_table(pairs, {name: make}, alphas_betas if k < 2 else alphas_betas[:1])
     if map_dir is not None:
         sparse = SparseMapSource(map_dir)
         rows += [dict(r, alpha_px=None, beta_m=None) for r in quality_table(pairs, {"sparse-map depth": lambda a, b: sparse})]
@@ -262,8 +306,10 @@ def quality_learned(png_dir: Path, nerf: Path | None, nerf_depth: Path | None, m
     if nerf_fn is not None:
         fi, fj = next((a, b) for a, b in pairs if a.traj != b.traj and a.traj.endswith("sunny") is not b.traj.endswith("sunny"))
         (Di, _), (Dj, _) = nerf_fn(fi), nerf_fn(fj)
-        n = plot_dense_pair(png_dir / "correspondences_nerf_pair.png", fi, fj, Di, Dj, f"NeRF depth: {fi.name} → {fj.name}")
-        out += ["", f"Picture: `bench/correspondences_nerf_pair.png` ({fi.name} → {fj.name}, {n} NeRF-depth correspondences)."]
+        Di, Dj = drop_depth_edges(Di, EDGE_RATIO), drop_depth_edges(Dj, EDGE_RATIO)
+        n = plot_dense_pair(png, fi, fj, Di, Dj, f"NeRF depth: {fi.name} → {fj.name}")
+        out += ["", f"Picture: `bench/{png.name}` ({fi.name} → {fj.name}, {n} NeRF-depth correspondences, "
+                f"edge filter {EDGE_RATIO:g})."]
     return out, info
 
 
@@ -277,11 +323,14 @@ def main() -> None:
     ap.add_argument("--nerf-minutes", default="?", help="training minutes per block, for the report only")
     ap.add_argument("--ab", action="store_true", help="also the α/β variants for NeRF depth")
     ap.add_argument("--first", type=int, help="only pairs between the first N frames of each trajectory (NeRF rendering is slow on CPU)")
+    ap.add_argument("--png", default="correspondences_nerf_pair.png", help="name of the NeRF pair picture in bench/")
+    ap.add_argument("--spread", type=float, nargs="*", default=(), metavar="TAU",
+                    help="with --nerf: also NeRF depth kept where its 0.25–0.75 opacity spread is <= TAU · depth")
     args = ap.parse_args()
     cpu = cpu_model()
     if args.nerf or args.nerf_depth or args.map:
-        rows, info = quality_learned(Path(__file__).parent, args.nerf, args.nerf_depth, args.map,
-                                     AB_TABLE if args.ab else AB_TABLE[:1], args.first)
+        rows, info = quality_learned(Path(__file__).parent / args.png, args.nerf, args.nerf_depth, args.map,
+                                     AB_TABLE if args.ab else AB_TABLE[:1], args.first, tuple(args.spread))
         cmd = " ".join(["bench/bench_correspondences.py"] + __import__("sys").argv[1:])
         text = "\n".join([
             "", "## Quality with NeRF depth and sparse-map depth (synthetic oracle, P1)", "",

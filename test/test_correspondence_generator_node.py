@@ -44,14 +44,43 @@ def read(data_dir: Path) -> dict[tuple[str, str], np.ndarray]:
     return {(s.frame_i, s.frame_j): s.matches for s in (ds.load(i) for i in range(len(ds)))}
 
 
-def test_node_equals_offline_twin(ros, tmp_path):
+def write_truth_depth_files(out: Path) -> Path:
+    """The bags' ground_truth/depth as DESIGN §5 depth files (what icdc render-depth writes)."""
+    from icdc_ros.nerf.render import write_depth, write_intrinsics
+    from icdc_ros.nerf.testmap import truth_depths
+    from icdc_ros.sfm.frames import load_trajectory
+
+    for bag in BAGS:
+        tr = load_trajectory(bag, images=False)
+        write_intrinsics(out, tr.traj, "cam0", tr.camera, 1.0)
+        for stamp, D in truth_depths(bag).items():
+            write_depth(out, f"{tr.traj}/cam0/{stamp}", D)
+    return out
+
+
+@pytest.mark.parametrize("kind", ["truth", "depth"])
+def test_node_equals_offline_twin(ros, tmp_path, kind):
+    """truth: the oracle (no edge filter); depth: rendered-depth files for the twin, the same depth on the
+    node's depth topic — both drop depth edges (the default edge_ratio), so both keep the same subset of
+    the unfiltered matches."""
     twin = tmp_path / "twin"
-    assert icdc(["correspondences", "--bags", *map(str, BAGS), "--source", "truth", "--out", str(twin),
-                 "--ref-spacing-m", SPACING]) == 0
+    spec = "truth" if kind == "truth" else f"depth:{write_truth_depth_files(tmp_path / 'depth')}"
+    args = ["correspondences", "--bags", *map(str, BAGS), "--source", spec, "--ref-spacing-m", SPACING,
+            "--pose-topic", "ground_truth/pose"]
+    assert icdc([*args, "--out", str(twin)]) == 0
+    if kind == "depth":   # the same depth without the edge filter is the oracle's, and keeps more
+        assert icdc([*args, "--out", str(tmp_path / "unfiltered"), "--edge-ratio", "0"]) == 0
+        assert icdc(["correspondences", "--bags", *map(str, BAGS), "--source", "truth", "--ref-spacing-m", SPACING,
+                     "--out", str(tmp_path / "oracle")]) == 0
+        full, oracle, kept = read(tmp_path / "unfiltered"), read(tmp_path / "oracle"), read(twin)
+        assert sorted(full) == sorted(oracle) and all(np.array_equal(full[k], oracle[k]) for k in full)
+        assert sum(map(len, kept.values())) < 0.95 * sum(map(len, full.values()))
+        for k in kept:   # a subset, row for row
+            assert {tuple(r) for r in kept[k]} <= {tuple(r) for r in full[k]}
     node = CorrespondenceGeneratorNode(parameter_overrides=[
         Parameter("trajectories", value=TRAJS), Parameter("output_dir", value=str(tmp_path / "node")),
         Parameter("depth_topic", value="ground_truth/depth"), Parameter("depth_info_topic", value=""),
-        Parameter("pose_topic", value="ground_truth/pose"), Parameter("source_name", value="truth"),
+        Parameter("pose_topic", value="ground_truth/pose"), Parameter("source_name", value=kind),
         Parameter("ref_spacing_m", value=float(SPACING)), Parameter("flush_idle_s", value=0.5),
         Parameter("diagnostics_period_s", value=0.2)])
     got: dict[str, list] = {"cloud": [], "pairs": []}

@@ -183,3 +183,19 @@ def test_core_bad_input(frames):
     assert np.isnan(r.aflow).all()
     empty = dense_correspondences(np.full_like(D, np.nan), D, K, K, f0.T_w_c, f1.T_w_c)
     assert empty.reason == "no valid depth in depth_i"
+
+
+def test_drop_depth_edges_removes_both_sides_of_a_step_and_sky_borders():
+    from icdc_ros.correspondence.sources import drop_depth_edges
+
+    D = np.full((6, 10), 10.0, np.float32)
+    D[:, 5:] = 5.0                           # a step at column 5
+    D[0, 0] = np.nan                         # an invalid (sky) pixel
+    D[:, 8] *= 1.1                           # a 10 % slope change: not an edge at ratio 1.2
+    out = drop_depth_edges(D, 1.2)
+    assert out.dtype == D.dtype
+    assert np.isnan(out[:, 4:6]).all()                              # both sides of the step
+    assert np.isnan(out[:2, :2]).all() and np.isfinite(out[2:, :2]).all()   # the sky pixel's neighbours
+    assert np.isfinite(out[:, 2:4]).all() and np.isfinite(out[:, 6:]).all()
+    assert np.isnan(drop_depth_edges(D, 1.05)[:, 7:10]).all()      # 10 % is an edge at 1.05
+    assert drop_depth_edges(D, None) is D

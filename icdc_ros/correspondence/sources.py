@@ -18,6 +18,13 @@ A source turns a pair of frames into matches (:meth:`PairSource.correspond` → 
 
 Matches are in the pixels of the frames' images (DESIGN §3); a depth rendered at another scale is
 mapped with ``x_img = (x + 0.5)·s − 0.5``.
+
+Rendered depth (``nerf``, ``depth``, and the node's ``camera/depth`` unless its source is ``truth``) first
+loses its depth edges (:func:`drop_depth_edges`, ``edge_ratio``; beyond the paper's two tests): at an
+occlusion boundary a NeRF's depth mixes foreground and background, and one NeRF agrees with itself there,
+so both tests pass such pixels in intra-domain pairs. On the dense-supervision NeRF of
+``bench/RESULTS_correspondences.md`` the filter at 1.2 takes precision from 93.2 % to 95.5 % within 2 px
+at 0.60× the oracle's density (was 0.67×).
 """
 from __future__ import annotations
 
@@ -35,6 +42,21 @@ from icdc_ros.geometry.poses import invert
 from icdc_ros.utils import InputError, logger
 
 SOURCES = ("nerf:DIR", "depth:DIR", "sparse:MAP_DIR", "truth", "homography")
+EDGE_RATIO = 1.2   # rendered depth: a pixel is dropped when max / min depth of its 3×3 neighbourhood exceeds this
+
+
+def drop_depth_edges(depth: np.ndarray, ratio: float | None) -> np.ndarray:
+    """``depth`` (H×W z-depth, NaN invalid) with NaN where the 3×3 neighbourhood's largest depth exceeds
+    ``ratio`` × its smallest — depth discontinuities, including next to invalid pixels (sky); ``ratio``
+    None or ≤ 1: unchanged."""
+    if ratio is None or ratio <= 1:
+        return depth
+    from scipy.ndimage import maximum_filter, minimum_filter
+
+    z = np.where(np.isfinite(depth) & (depth > 0), depth, np.inf).astype(np.float64)
+    lo = minimum_filter(z, size=3, mode="nearest")
+    hi = maximum_filter(z, size=3, mode="nearest")
+    return np.where(hi <= ratio * lo, depth, np.nan).astype(depth.dtype)
 
 
 @dataclass
@@ -156,15 +178,18 @@ class DenseDepthSource:
     """Dense iCDC correspondences from a depth source (loop test α px, depth test β m); depth cached per frame."""
 
     def __init__(self, kind: str, depth: DepthFn | None = None, alpha_px: float = ALPHA_PX, beta_m: float = BETA_M,
-                 cache: int = 64):
+                 cache: int = 64, edge_ratio: float | None = None):
         self.name, self.depth_fn = kind, depth or truth_depth
-        self.alpha_px, self.beta_m = alpha_px, beta_m
+        self.alpha_px, self.beta_m, self.edge_ratio = alpha_px, beta_m, edge_ratio
         self._cache: OrderedDict[str, tuple | None] = OrderedDict()
         self._cache_size = cache
 
     def depth(self, frame: Frame):
         if frame.name not in self._cache:
-            self._cache[frame.name] = self.depth_fn(frame)
+            d = self.depth_fn(frame)
+            if d is not None and d[0] is not None and self.edge_ratio:
+                d = (drop_depth_edges(np.asarray(d[0]), self.edge_ratio), d[1])
+            self._cache[frame.name] = d
             if len(self._cache) > self._cache_size:
                 self._cache.popitem(last=False)
         return self._cache[frame.name]
@@ -255,8 +280,10 @@ class HomographySource:
                           {"pixels": c.width * c.height, "kept": n})
 
 
-def make_source(spec: str, alpha_px: float = ALPHA_PX, beta_m: float = BETA_M) -> PairSource:
-    """``nerf:DIR`` | ``depth:DIR`` | ``sparse:MAP_DIR`` | ``truth`` | ``homography`` → a source."""
+def make_source(spec: str, alpha_px: float = ALPHA_PX, beta_m: float = BETA_M,
+                edge_ratio: float | None = EDGE_RATIO) -> PairSource:
+    """``nerf:DIR`` | ``depth:DIR`` | ``sparse:MAP_DIR`` | ``truth`` | ``homography`` → a source; ``edge_ratio``
+    applies to the rendered depth of ``nerf`` and ``depth`` (None: no edge filter)."""
     kind, _, arg = spec.partition(":")
     if kind == "truth" and not arg:
         return DenseDepthSource("truth", truth_depth, alpha_px, beta_m)
@@ -266,5 +293,5 @@ def make_source(spec: str, alpha_px: float = ALPHA_PX, beta_m: float = BETA_M) -
         if kind == "sparse":
             return SparseMapSource(Path(arg))
         fn = FileDepth(Path(arg)) if kind == "depth" else NerfDepth(Path(arg))
-        return DenseDepthSource(kind, fn, alpha_px, beta_m)
+        return DenseDepthSource(kind, fn, alpha_px, beta_m, edge_ratio=edge_ratio)
     raise InputError(f"--source {spec!r}: expected one of {' | '.join(SOURCES)}")
