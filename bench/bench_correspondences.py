@@ -276,7 +276,7 @@ def quality_learned(png: Path, nerf: Path | None, nerf_depth: Path | None, map_d
         nerf_fn = memo_depth(FileDepth(nerf_depth))
     elif renders is not None:
         nerf_fn = renders.depth(None)
-    if nerf_fn is not None:   # as icdc correspondences --source nerf:DIR (depth edges dropped), and without
+    if nerf_fn is not None:   # with the depth-edge filter (icdc correspondences --edge-ratio 1.2) and without
         srcs[f"NeRF depth (edge filter {EDGE_RATIO:g})"] = lambda a, b: DenseDepthSource(
             "nerf", nerf_fn, a, b, edge_ratio=EDGE_RATIO)
         srcs["NeRF depth, no edge filter"] = lambda a, b: DenseDepthSource("nerf", nerf_fn, a, b)

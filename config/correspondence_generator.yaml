@@ -15,7 +15,7 @@ correspondence_generator:
     sync_slop_s: 0.0
     alpha_px: 2.0                       # loop consistency (paper)
     beta_m: 0.15                        # depth consistency (paper)
-    edge_ratio: 1.2                     # drop depth edges (3x3 max/min > this; 0 = off; never for truth)
+    edge_ratio: 0.0                     # > 0: drop depth edges (3x3 max/min > this; 1.2 measured); never for truth
     ref_spacing_m: 6.0                  # reference keyframes (paper)
     max_distance_m: 6.0                 # query frames within (paper)
     max_angle_deg: 45.0

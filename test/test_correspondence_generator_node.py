@@ -61,15 +61,16 @@ def write_truth_depth_files(out: Path) -> Path:
 @pytest.mark.parametrize("kind", ["truth", "depth"])
 def test_node_equals_offline_twin(ros, tmp_path, kind):
     """truth: the oracle (no edge filter); depth: rendered-depth files for the twin, the same depth on the
-    node's depth topic — both drop depth edges (the default edge_ratio), so both keep the same subset of
+    node's depth topic, both with the depth-edge filter on (edge_ratio 1.2): both keep the same subset of
     the unfiltered matches."""
     twin = tmp_path / "twin"
     spec = "truth" if kind == "truth" else f"depth:{write_truth_depth_files(tmp_path / 'depth')}"
     args = ["correspondences", "--bags", *map(str, BAGS), "--source", spec, "--ref-spacing-m", SPACING,
             "--pose-topic", "ground_truth/pose"]
-    assert icdc([*args, "--out", str(twin)]) == 0
+    edges = ["--edge-ratio", "1.2"] if kind == "depth" else []
+    assert icdc([*args, *edges, "--out", str(twin)]) == 0
     if kind == "depth":   # the same depth without the edge filter is the oracle's, and keeps more
-        assert icdc([*args, "--out", str(tmp_path / "unfiltered"), "--edge-ratio", "0"]) == 0
+        assert icdc([*args, "--out", str(tmp_path / "unfiltered")]) == 0
         assert icdc(["correspondences", "--bags", *map(str, BAGS), "--source", "truth", "--ref-spacing-m", SPACING,
                      "--out", str(tmp_path / "oracle")]) == 0
         full, oracle, kept = read(tmp_path / "unfiltered"), read(tmp_path / "oracle"), read(twin)
@@ -81,6 +82,7 @@ def test_node_equals_offline_twin(ros, tmp_path, kind):
         Parameter("trajectories", value=TRAJS), Parameter("output_dir", value=str(tmp_path / "node")),
         Parameter("depth_topic", value="ground_truth/depth"), Parameter("depth_info_topic", value=""),
         Parameter("pose_topic", value="ground_truth/pose"), Parameter("source_name", value=kind),
+        Parameter("edge_ratio", value=1.2),
         Parameter("ref_spacing_m", value=float(SPACING)), Parameter("flush_idle_s", value=0.5),
         Parameter("diagnostics_period_s", value=0.2)])
     got: dict[str, list] = {"cloud": [], "pairs": []}

@@ -25,8 +25,7 @@ import numpy as np
 
 from icdc_ros.correspondence.dataset import write_frame, write_pair
 from icdc_ros.correspondence.dense import ALPHA_PX, BETA_M
-from icdc_ros.correspondence.sources import (EDGE_RATIO, SOURCES, Frame, HomographySource, PairResult, PairSource,
-                                             make_source)
+from icdc_ros.correspondence.sources import SOURCES, Frame, HomographySource, PairResult, PairSource, make_source
 from icdc_ros.data import bagio
 from icdc_ros.geometry.training_stream import StreamFrame, TrainingRule, TrainingStream
 from icdc_ros.ros.sync import TimeSynchronizer
@@ -148,8 +147,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="dataset directory DATA_DIR (DESIGN §5)")
     parser.add_argument("--alpha-px", type=float, default=ALPHA_PX, help="loop-consistency threshold (px)")
     parser.add_argument("--beta-m", type=float, default=BETA_M, help="depth-consistency threshold (m)")
-    parser.add_argument("--edge-ratio", type=float, default=EDGE_RATIO,
-                        help="nerf/depth sources: drop depth pixels whose 3x3 max/min depth exceeds this (0: keep all)")
+    parser.add_argument("--edge-ratio", type=float, default=0.0,
+                        help="nerf/depth sources: drop depth pixels whose 3x3 max/min depth exceeds this "
+                             "(0, the default: keep all; 1.2 measured on full-resolution NeRF depth)")
     parser.add_argument("--pose-topic", default=None,
                         help="pose topic suffix (default: ground_truth/pose for --source truth, else camera/pose)")
     parser.add_argument("--ref-spacing-m", type=float, default=TrainingRule.ref_spacing_m)
@@ -159,7 +159,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def generate_dataset(bags: list[Path], source_spec: str, out: Path, alpha_px: float = ALPHA_PX, beta_m: float = BETA_M,
                      pose_topic: str | None = None, rule: TrainingRule | None = None, overwrite: bool = False,
-                     edge_ratio: float | None = EDGE_RATIO) -> dict:
+                     edge_ratio: float | None = None) -> dict:
     """The library twin of ``icdc correspondences``: frames of ``bags`` (in order) through the streaming pair
     rule and ``source_spec`` into the dataset ``out`` (written atomically); returns its report."""
     from tqdm import tqdm

@@ -19,12 +19,13 @@ A source turns a pair of frames into matches (:meth:`PairSource.correspond` → 
 Matches are in the pixels of the frames' images (DESIGN §3); a depth rendered at another scale is
 mapped with ``x_img = (x + 0.5)·s − 0.5``.
 
-Rendered depth (``nerf``, ``depth``, and the node's ``camera/depth`` unless its source is ``truth``) first
-loses its depth edges (:func:`drop_depth_edges`, ``edge_ratio``; beyond the paper's two tests): at an
-occlusion boundary a NeRF's depth mixes foreground and background, and one NeRF agrees with itself there,
-so both tests pass such pixels in intra-domain pairs. On the dense-supervision NeRF of
-``bench/RESULTS_correspondences.md`` the filter at 1.2 takes precision from 93.2 % to 95.5 % within 2 px
-at 0.60× the oracle's density (was 0.67×).
+Optionally (``edge_ratio``, off by default; beyond the paper's two tests) rendered depth first loses its
+depth edges (:func:`drop_depth_edges`): at an occlusion boundary a NeRF's depth mixes foreground and
+background, and one NeRF agrees with itself there, so both tests pass such pixels in intra-domain pairs. On
+the dense-supervision NeRF of ``bench/RESULTS_correspondences.md`` (full-resolution depth) ``EDGE_RATIO``
+= 1.2 takes precision from 93.2 % to 95.5 % within 2 px at 0.60× the oracle's density (was 0.67×); on the
+main job's quarter-scale renders of the sample's NeRFs it kept 1.4 % of the pixels instead of 7.2 % and the
+trained network got worse, hence off by default.
 """
 from __future__ import annotations
 
@@ -42,7 +43,7 @@ from icdc_ros.geometry.poses import invert
 from icdc_ros.utils import InputError, logger
 
 SOURCES = ("nerf:DIR", "depth:DIR", "sparse:MAP_DIR", "truth", "homography")
-EDGE_RATIO = 1.2   # rendered depth: a pixel is dropped when max / min depth of its 3×3 neighbourhood exceeds this
+EDGE_RATIO = 1.2   # the measured edge_ratio: drop a pixel when its 3×3 neighbourhood's max / min depth exceeds it
 
 
 def drop_depth_edges(depth: np.ndarray, ratio: float | None) -> np.ndarray:
@@ -281,9 +282,9 @@ class HomographySource:
 
 
 def make_source(spec: str, alpha_px: float = ALPHA_PX, beta_m: float = BETA_M,
-                edge_ratio: float | None = EDGE_RATIO) -> PairSource:
+                edge_ratio: float | None = None) -> PairSource:
     """``nerf:DIR`` | ``depth:DIR`` | ``sparse:MAP_DIR`` | ``truth`` | ``homography`` → a source; ``edge_ratio``
-    applies to the rendered depth of ``nerf`` and ``depth`` (None: no edge filter)."""
+    applies to the rendered depth of ``nerf`` and ``depth`` (None: no edge filter, the default)."""
     kind, _, arg = spec.partition(":")
     if kind == "truth" and not arg:
         return DenseDepthSource("truth", truth_depth, alpha_px, beta_m)

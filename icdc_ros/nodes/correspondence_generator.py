@@ -25,7 +25,7 @@ from geometry_msgs.msg import PoseStamped
 from std_msgs.msg import String
 
 from icdc_ros.correspondence.generate import CorrespondenceGenerator, GeneratedPair, frame_from_messages
-from icdc_ros.correspondence.sources import EDGE_RATIO, DenseDepthSource
+from icdc_ros.correspondence.sources import DenseDepthSource
 from icdc_ros.geometry.training_stream import TrainingRule
 from icdc_ros.ros.convert import header_stamp_ns, stamp_to_ros
 from icdc_ros.ros.node_base import ERROR, OK, WARN, Diagnostics, Param, declare_parameters, run_node
@@ -47,7 +47,7 @@ PARAMS = {
     "sync_slop_s": Param(0.0, "stamp tolerance of the synchroniser (0 = exact stamps)"),
     "alpha_px": Param(2.0, "loop-consistency threshold (px)"),
     "beta_m": Param(0.15, "depth-consistency threshold (m)"),
-    "edge_ratio": Param(EDGE_RATIO, "drop depth pixels whose 3x3 max/min depth exceeds this (0 = keep all; never for truth)"),
+    "edge_ratio": Param(0.0, "drop depth pixels whose 3x3 max/min depth exceeds this (0 = keep all; 1.2 measured; never for truth)"),
     "ref_spacing_m": Param(_R.ref_spacing_m, "reference keyframes this far apart along each trajectory (m)"),
     "max_distance_m": Param(_R.max_distance_m, "query frames within this distance of the reference (m)"),
     "max_angle_deg": Param(_R.max_angle_deg, "and within this viewing-angle difference (deg)"),
