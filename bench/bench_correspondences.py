@@ -246,8 +246,10 @@ class NerfRenders:
             if f.traj not in self.renderers:
                 self.renderers[f.traj] = load_renderer(self.nerf, f.traj)
             out = self.renderers[f.traj].render(np.asarray(f.T_w_c, np.float64), f.camera, f.name)
-            nan = np.full((f.camera.height, f.camera.width), np.nan, np.float32)
-            self.done[f.name] = (out["depth"], out["depth_spread"]) if out is not None else (nan, nan)
+            if out is None:   # no trained block covers the pose
+                nan = np.full((f.camera.height, f.camera.width), np.nan, np.float32)
+                out = {"depth": nan, "depth_spread": nan}
+            self.done[f.name] = (out["depth"], out["depth_spread"])
         return self.done[f.name]
 
     def depth(self, tau: float | None):
@@ -276,17 +278,18 @@ def quality_learned(png: Path, nerf: Path | None, nerf_depth: Path | None, map_d
         nerf_fn = memo_depth(FileDepth(nerf_depth))
     elif renders is not None:
         nerf_fn = renders.depth(None)
+    with_ab = ["true depth (oracle)"]   # the sources that get the α/β variants
     if nerf_fn is not None:   # with the depth-edge filter (icdc correspondences --edge-ratio 1.2) and without
-        srcs[f"NeRF depth (edge filter {EDGE_RATIO:g})"] = lambda a, b: DenseDepthSource(
-            "nerf", nerf_fn, a, b, edge_ratio=EDGE_RATIO)
+        with_ab.append(f"NeRF depth (edge filter {EDGE_RATIO:g})")
+        srcs[with_ab[-1]] = lambda a, b: DenseDepthSource("nerf", nerf_fn, a, b, edge_ratio=EDGE_RATIO)
         srcs["NeRF depth, no edge filter"] = lambda a, b: DenseDepthSource("nerf", nerf_fn, a, b)
     for tau in spreads if renders is not None else ():
         srcs[f"NeRF depth (edge filter), spread ≤ {tau:g} · depth"] = (
             lambda t: lambda a, b: DenseDepthSource("nerf", renders.depth(t), a, b, edge_ratio=EDGE_RATIO))(tau)
     t0 = time.perf_counter()
     rows = []
-    for k, (name, make) in enumerate(srcs.items()):   # the α/β variants for the oracle and the default NeRF row
-        rows += quality_table(pairs, {name: make}, alphas_betas if k < 2 else alphas_betas[:1])
+    for name, make in srcs.items():
+        rows += quality_table(pairs, {name: make}, alphas_betas if name in with_ab else alphas_betas[:1])
     if map_dir is not None:
         sparse = SparseMapSource(map_dir)
         rows += [dict(r, alpha_px=None, beta_m=None) for r in quality_table(pairs, {"sparse-map depth": lambda a, b: sparse})]

@@ -86,15 +86,16 @@ def test_crossing_depth_interpolated_inside_interval():
 def test_termination_spread_zero_on_a_wall_and_ln3_over_sigma_in_fog():
     """The depth between the 0.25 and 0.75 opacity crossings: < 1 cm for a wall (density 1e4 from 10.37 m),
     ln 3 / σ for a homogeneous fog of density σ (opacity 1 − e^{−σ(t − t0)}), NaN when never opaque."""
-    from icdc_ros.nerf.sampler import termination_spread
+    from icdc_ros.nerf.sampler import termination_spread, transmittance
 
     edges = torch.linspace(0.5, 40, 257)[None].double()
     one = torch.ones(1, dtype=torch.float64)
     t0 = 10.37
     frac = ((edges[:, 1:] - t0) / (edges[:, 1:] - edges[:, :-1])).clamp(0, 1)
-    assert float(termination_spread(1e4 * frac, edges, one)) < 0.01
-    assert float(termination_spread(0.5 * frac, edges, one)) == pytest.approx(math.log(3) / 0.5, rel=1e-6)
-    assert math.isnan(float(termination_spread(0.001 * frac, edges, one)))   # 0.75 never reached by 40 m
+    assert float(termination_spread(transmittance(1e4 * frac, edges, one), edges)) < 0.01
+    fog = termination_spread(transmittance(0.5 * frac, edges, one), edges)
+    assert float(fog) == pytest.approx(math.log(3) / 0.5, rel=1e-6)
+    assert math.isnan(float(termination_spread(transmittance(0.001 * frac, edges, one), edges)))   # 0.75 never reached by 40 m
 
 
 def test_distortion_loss_equals_the_double_sum_and_prefers_one_surface():

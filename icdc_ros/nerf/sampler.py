@@ -26,6 +26,7 @@ the weighted mean depth Σ w_i t_i / Σ w_i (NaN where Σ w_i < thr), reported f
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -146,40 +147,47 @@ def _sample_pdf(edges: torch.Tensor, w: torch.Tensor, n: int, stratified: bool) 
     return e0 + f * (e1 - e0)
 
 
-def transmittance(sigma: torch.Tensor, edges: torch.Tensor, dn: torch.Tensor):
-    """(density per metre of z, transmittance before and after each interval) of R×K intervals."""
-    sig = sigma * dn[:, None]
-    T_incl = torch.exp(-torch.cumsum(sig * (edges[:, 1:] - edges[:, :-1]), -1))
+class Transmittance(NamedTuple):
+    """R×K intervals: density per metre of z, interval lengths, transmittance before and after each."""
+    sig: torch.Tensor
+    dt: torch.Tensor
+    T: torch.Tensor
+    T_incl: torch.Tensor
+
+    def weights(self) -> torch.Tensor:
+        return self.T * (1 - torch.exp(-self.sig * self.dt))
+
+    def crossing(self, edges: torch.Tensor, thr: float) -> torch.Tensor:
+        """z-depth where the accumulated opacity first reaches thr (NaN where it never does), exact for a
+        piecewise-constant density."""
+        crossed = self.T_incl <= 1 - thr
+        has = crossed.any(-1)
+        i = torch.argmax(crossed.int(), -1, keepdim=True)
+        Ti, si = self.T.gather(1, i), self.sig.gather(1, i)
+        s = (torch.log(Ti.clamp_min(1e-12) / (1 - thr)) / si.clamp_min(1e-12)).clamp_min(0)
+        s = torch.minimum(s, self.dt.gather(1, i))
+        return torch.where(has, (edges.gather(1, i) + s).squeeze(1), torch.full_like(has, float("nan"), dtype=edges.dtype))
+
+
+def transmittance(sigma: torch.Tensor, edges: torch.Tensor, dn: torch.Tensor) -> Transmittance:
+    """The transmittance of intervals [edges_i, edges_i+1] with densities sigma (per normalised unit, R×K)."""
+    sig, dt = sigma * dn[:, None], edges[:, 1:] - edges[:, :-1]
+    T_incl = torch.exp(-torch.cumsum(sig * dt, -1))
     T = torch.cat([torch.ones_like(T_incl[:, :1]), T_incl[:, :-1]], -1)
-    return sig, T, T_incl
+    return Transmittance(sig, dt, T, T_incl)
 
 
 def composite(sigma: torch.Tensor, edges: torch.Tensor, dn: torch.Tensor, thr: float):
     """Weights and crossing depth of intervals [edges_i, edges_i+1] with densities sigma (R×K)."""
-    sig, T, T_incl = transmittance(sigma, edges, dn)
-    w = T * (1 - torch.exp(-sig * (edges[:, 1:] - edges[:, :-1])))
-    return w, crossing(sig, edges, T, T_incl, thr)
+    tr = transmittance(sigma, edges, dn)
+    return tr.weights(), tr.crossing(edges, thr)
 
 
-def crossing(sig: torch.Tensor, edges: torch.Tensor, T: torch.Tensor, T_incl: torch.Tensor, thr: float) -> torch.Tensor:
-    """z-depth where the accumulated opacity first reaches thr (NaN where it never does), exact for a
-    piecewise-constant density sig (per metre of z) with transmittance T before / T_incl after each interval."""
-    crossed = T_incl <= 1 - thr
-    has = crossed.any(-1)
-    i = torch.argmax(crossed.int(), -1, keepdim=True)
-    Ti, si = T.gather(1, i), sig.gather(1, i)
-    s = (torch.log(Ti.clamp_min(1e-12) / (1 - thr)) / si.clamp_min(1e-12)).clamp_min(0)
-    s = torch.minimum(s, (edges[:, 1:] - edges[:, :-1]).gather(1, i))
-    return torch.where(has, (edges.gather(1, i) + s).squeeze(1), torch.full_like(has, float("nan"), dtype=edges.dtype))
-
-
-def termination_spread(sigma: torch.Tensor, edges: torch.Tensor, dn: torch.Tensor, lo: float = 0.25,
-                       hi: float = 0.75) -> torch.Tensor:
+def termination_spread(tr: Transmittance, edges: torch.Tensor, lo: float = 0.25, hi: float = 0.75) -> torch.Tensor:
     """Depth between the lo and hi accumulated-opacity crossings of each ray (metres; NaN where the ray
     never reaches hi): ~0 on an opaque surface, large for a semi-transparent smear whose 0.5 crossing
     (the rendered depth) is ill-defined — the NeRF's own confidence in its depth."""
-    sig, T, T_incl = transmittance(sigma, edges, dn)
-    return crossing(sig, edges, T, T_incl, hi) - crossing(sig, edges, T, T_incl, lo)
+    return tr.crossing(edges, hi) - tr.crossing(edges, lo)
 
 
 def render_rays(field: NerfField, grid: OccupancyGrid | None, cfg: NerfConfig, o_n: torch.Tensor, d_n: torch.Tensor,
@@ -225,7 +233,8 @@ def render_rays(field: NerfField, grid: OccupancyGrid | None, cfg: NerfConfig, o
     dirs = (d_n / dn[:, None])[:, None].expand_as(x)
     sigma, rgb = field(x.reshape(-1, 3), dirs.reshape(-1, 3))
     sigma, rgb = sigma.reshape(mids.shape), rgb.reshape(*mids.shape, -1)
-    w, depth = composite(sigma, edges, dn, cfg.opacity_threshold)
+    tr = transmittance(sigma, edges, dn)
+    w, depth = tr.weights(), tr.crossing(edges, cfg.opacity_threshold)
     acc = w.sum(-1)
     color = (w[..., None] * rgb).sum(1) + (1 - acc)[:, None] * torch.sigmoid(field.background)[None]
     expected = (w * mids).sum(-1) / acc.clamp_min(1e-9)
@@ -233,7 +242,8 @@ def render_rays(field: NerfField, grid: OccupancyGrid | None, cfg: NerfConfig, o
     out = {"depth": depth, "depth_expected": expected, "rgb": color, "acc": acc, "weights": w, "edges": edges,
            "mids": mids}
     if not train:
-        out["depth_spread"] = termination_spread(sigma.detach(), edges, dn)
+        with torch.no_grad():
+            out["depth_spread"] = termination_spread(tr, edges)
     if cfg.sampler == "proposal":
         out.update(prop_edges=ce, prop_weights=prop_w)
     return out
@@ -264,4 +274,3 @@ def distortion_loss(edges: torch.Tensor, w: torch.Tensor, near: float, far: floa
     cwm = torch.cumsum(wm, -1) - wm     # Σ_{j<i} w_j m_j
     cross = 2 * (w * (m * cw - cwm)).sum(-1)
     return (cross + (w ** 2 * ds).sum(-1) / 3).mean()
-
