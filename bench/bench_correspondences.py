@@ -262,14 +262,15 @@ class NerfRenders:
 
 
 def quality_learned(png: Path, nerf: Path | None, nerf_depth: Path | None, map_dir: Path | None,
-                    alphas_betas, first: int | None = None, spreads: tuple = ()) -> tuple[list[str], dict]:
+                    alphas_betas, first: int | None = None, spreads: tuple = (),
+                    place: Path = Path("bags/P1")) -> tuple[list[str], dict]:
     """Quality of NeRF depth (α/β table; with ``spreads``, also NeRF depth kept only where its termination
     spread is ≤ tau · depth) and sparse-map depth on the sample pairs, beside true depth (the oracle)."""
     from icdc_ros.correspondence.quality import quality_table
     from icdc_ros.correspondence.sources import (EDGE_RATIO, DenseDepthSource, FileDepth, SparseMapSource,
                                                  drop_depth_edges)
 
-    pairs = sample_pairs(first=first)
+    pairs = sample_pairs(place, first=first)
     intra = sum(a.traj == b.traj for a, b in pairs)
     srcs: dict = {"true depth (oracle)": lambda a, b: DenseDepthSource("truth", None, a, b)}
     nerf_fn = None
@@ -325,6 +326,8 @@ def main() -> None:
     ap.add_argument("--map", type=Path, help="MAP_DIR of icdc refine-map (sparse-map baseline: MAP_DIR/joint)")
     ap.add_argument("--nerf-minutes", default="?", help="training minutes per block, for the report only")
     ap.add_argument("--ab", action="store_true", help="also the α/β variants for NeRF depth")
+    ap.add_argument("--place", type=Path, default=Path("bags/P1"),
+                    help="the place's bags (one directory per trajectory; default the committed sample's P1)")
     ap.add_argument("--first", type=int, help="only pairs between the first N frames of each trajectory (NeRF rendering is slow on CPU)")
     ap.add_argument("--png", default="correspondences_nerf_pair.png", help="name of the NeRF pair picture in bench/")
     ap.add_argument("--spread", type=float, nargs="*", default=(), metavar="TAU",
@@ -333,10 +336,11 @@ def main() -> None:
     cpu = cpu_model()
     if args.nerf or args.nerf_depth or args.map:
         rows, info = quality_learned(Path(__file__).parent / args.png, args.nerf, args.nerf_depth, args.map,
-                                     AB_TABLE if args.ab else AB_TABLE[:1], args.first, tuple(args.spread))
+                                     AB_TABLE if args.ab else AB_TABLE[:1], args.first, tuple(args.spread),
+                                     args.place)
         cmd = " ".join(["bench/bench_correspondences.py"] + __import__("sys").argv[1:])
         text = "\n".join([
-            "", "## Quality with NeRF depth and sparse-map depth (synthetic oracle, P1)", "",
+            "", f"## Quality with NeRF depth and sparse-map depth (synthetic oracle, {args.place})", "",
             f"Command: `.venv/bin/python {cmd}`  ",
             f"Machine: {cpu}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} at the end, torch "
             f"{torch.__version__}{'; NeRF: ' + args.nerf_minutes + ' training minutes per block' if args.nerf or args.nerf_depth else ''}; measuring took "

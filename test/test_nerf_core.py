@@ -204,6 +204,7 @@ def test_train_block_manifest_and_weights(trained):
     assert m["status"] == "trained", m.get("reason")
     assert m["held_out"] and not set(m["held_out"]) & set(m["frames"])
     assert 0.5 < m["share_inside_box"]["x16"] <= 1.0
+    assert TINY.stereo_points_per_frame > 0 and "stereo_points" not in m   # stereo on, but the sample is mono
     w = torch.load(root / "nerf" / "P1_sunny" / "block_000.pt", weights_only=True)
     assert w["field"]["grid.table"].dtype == torch.float16
     assert not (root / "nerf" / "P1_sunny" / "block_000.ckpt.pt").exists()

@@ -259,6 +259,19 @@ def test_geometric_change_visible_along_drive():
     assert seen > 20
 
 
+def test_sample_stereo_drives_the_samples_p1():
+    """`--preset sample_stereo` is the committed sample's P1 with cam1: the same drives (poses, stamps, GNSS)."""
+    mono, stereo = PRESETS["sample"], PRESETS["sample_stereo"]
+    assert stereo.stereo and not mono.stereo and stereo.places == mono.places[:1]
+    assert (stereo.width, stereo.height, stereo.frames, stereo.rate_hz) == (mono.width, mono.height, mono.frames, mono.rate_hz)
+    spec = mono.places[0]
+    place = build_place(spec.name, spec.layout, mono.length_m * 1.2 + 10, np.random.SeedSequence([0, 0, 0]))
+    for tidx, ts in enumerate(spec.trajectories):
+        a, b = (plan_trajectory(p, place, 0, tidx, DOMAINS[ts.domain], ts.extras, 0) for p in (mono, stereo))
+        assert np.array_equal(a.drive.T_w_c, b.drive.T_w_c) and np.array_equal(a.drive.stamps_ns, b.drive.stamps_ns)
+        assert np.array_equal(a.gnss_idx, b.gnss_idx)
+
+
 def test_cli_synth_makes_bags(tmp_path):
     pytest.importorskip("icdc_ros.data.importer")
     from icdc_ros.cli import main

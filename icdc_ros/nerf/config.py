@@ -58,6 +58,14 @@ class NerfConfig:
     depth_l1_weight: float = 0.2      # relative L1 on the expected depth of keypoint rays
     depth_sigma_rel: float = 0.01     # σ of the keypoint depth prior: rel · z + abs
     depth_sigma_abs_m: float = 0.03
+    # dense stereo depth (stereo bags only; icdc_ros.nerf.stereo): SGBM pixels per cam0 frame as extra depth
+    # rays, each with σ = max(keypoint σ, z² σ_d / (f B)); 0 = off (the map's points only). On the stereo
+    # sample: median depth error 1.38 → 0.28 m (sunny), correspondences 55 → 80 % within 2 px
+    stereo_points_per_frame: int = 500
+    stereo_rays_per_step: int = 128
+    stereo_min_disparity_px: float = 3.0
+    stereo_disparity_sigma_px: float = 0.3
+    stereo_consistency_px: float = 0.0   # > 0: keep SGBM pixels that a neighbouring stereo frame sees alike
     runs: int = 1                     # runs per try, each on a slightly transformed scene (paper: several)
     max_tries: int = 3                # tries (of `runs` runs) before the block is abandoned
     keypoint_error_threshold_m: float = 1.0  # a run is good when its mean keypoint depth error is below this

@@ -89,6 +89,13 @@ def load_frames(bag: Path, observations: dict | None = None) -> Frames:
             fr.T_w_c[k] = T
             if len(uv):
                 fr.obs[k] = (uv, X)
+    if observations and len(trajs) > 1:   # the map has cam0: cam1 follows it through the bag's rig offset
+        bag_pose = {(int(t.stamps_ns[i]), ci): t.T_w_c[i] for ci, t in enumerate(trajs) for i in range(len(t))}
+        cam0_at = {int(fr.stamps_ns[k]): k for k in range(len(fr)) if fr.cams[k] == "cam0"}
+        for k in range(len(fr)):
+            s, k0 = int(fr.stamps_ns[k]), cam0_at.get(int(fr.stamps_ns[k]))
+            if fr.cams[k] == "cam1" and k0 is not None and fr.names[k0] in observations and fr.names[k] not in observations:
+                fr.T_w_c[k] = fr.T_w_c[k0] @ invert(bag_pose[(s, 0)]) @ bag_pose[(s, 1)]
     if observations is not None and not fr.obs:
         logger.warning("%s: the map has no points for any frame of %s", bag, fr.traj)
     return fr

@@ -35,6 +35,7 @@ from icdc_ros.nerf.inputs import (Frames, bag_digest, find_model, load_frames, m
                                   read_map_observations)
 from icdc_ros.nerf.normalize import SceneTransform, drop_far_points, fit_transform, share_inside_box
 from icdc_ros.nerf.sampler import OccupancyGrid, distortion_loss, interlevel_loss, render_rays
+from icdc_ros.nerf.stereo import stereo_depth_points
 from icdc_ros.utils import InputError, logger
 
 
@@ -104,8 +105,9 @@ def keypoint_depths(fr: Frames, idx: list[int], cfg: NerfConfig) -> list[tuple[i
 
 
 def keypoint_rays(fr: Frames, kps, tf: SceneTransform, dev) -> RaySet:
+    """Depth rays of (i, uv, z, ...) per frame (map points; stereo points carry their σ as a 4th entry)."""
     os, ds, zs = [], [], []
-    for i, uv, z in kps:
+    for i, uv, z, *_ in kps:
         o, d = camera_rays(fr.T_w_c[i], fr.cameras[i], uv, tf)
         os.append(o), ds.append(d), zs.append(z)
     cat = lambda a: torch.from_numpy(np.concatenate(a).astype(np.float32)).to(dev)  # noqa: E731
@@ -114,10 +116,13 @@ def keypoint_rays(fr: Frames, kps, tf: SceneTransform, dev) -> RaySet:
 
 # --- losses ------------------------------------------------------------------------------------------
 
-def depth_losses(out: dict, z: torch.Tensor, cfg: NerfConfig) -> tuple[torch.Tensor, torch.Tensor]:
-    """(DS-NeRF termination cross-entropy, relative L1 of the expected depth) for keypoint rays."""
+def depth_losses(out: dict, z: torch.Tensor, cfg: NerfConfig,
+                 sigma: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(DS-NeRF termination cross-entropy, relative L1 of the expected depth) for depth rays; the prior's σ is
+    rel · z + abs, or at least ``sigma`` (per ray) where given."""
     e, w = out["edges"], out["weights"]
-    sig = (cfg.depth_sigma_rel * z + cfg.depth_sigma_abs_m)[:, None]
+    sig = cfg.depth_sigma_rel * z + cfg.depth_sigma_abs_m
+    sig = (sig if sigma is None else torch.maximum(sig, sigma))[:, None]
     cdf = 0.5 * (1 + torch.erf((e - z[:, None]) / (sig * math.sqrt(2))))
     g = cdf[:, 1:] - cdf[:, :-1]
     mass = g.sum(-1, keepdim=True)
@@ -172,10 +177,11 @@ def make_optimizer(field: NerfField, cfg: NerfConfig) -> torch.optim.Optimizer:
 
 
 def train_run(cfg: NerfConfig, fr: Frames, idx: list[int], kps, tf: SceneTransform, budget_s: float, seed: int,
-              ckpt: "Checkpointer", state: dict | None, desc: str, max_steps: int = 0) -> dict:
+              ckpt: "Checkpointer", state: dict | None, desc: str, max_steps: int = 0, stereo=()) -> dict:
     """Train one run for ``budget_s`` seconds of training time, or for exactly ``max_steps`` steps when
     that is > 0 (a budget that does not depend on the machine's load); returns its weights and
-    keypoint error."""
+    keypoint error (over the map's points and the ``stereo`` points together: with stereo the map's points
+    are the minority and the less accurate — a fifth of the sample's SIFT depths are > 20 % off)."""
     dev = device()
     torch.manual_seed(seed)
     channels = 1 if fr.images[idx[0]].ndim == 2 else fr.images[idx[0]].shape[2]
@@ -191,6 +197,12 @@ def train_run(cfg: NerfConfig, fr: Frames, idx: list[int], kps, tf: SceneTransfo
         step, elapsed = int(state["step"]), float(state["elapsed_s"])
     px = pixel_rays(fr, idx, tf, dev)
     kr = keypoint_rays(fr, kps, tf, dev)
+    sr = keypoint_rays(fr, stereo, tf, dev) if stereo else None
+    ns = cfg.stereo_rays_per_step if sr is not None else 0
+    check = kr   # the restart check's points: all of the block's depth supervision (with stereo, mostly SGBM's)
+    if sr is not None:
+        s_sigma = torch.from_numpy(np.concatenate([s for *_, s in stereo]).astype(np.float32)).to(dev)
+        check = RaySet(*(torch.cat([getattr(kr, k), getattr(sr, k)]) for k in ("o", "d", "target")))
     gen = torch.Generator(device=dev).manual_seed(seed + step)
     total, unit = (max_steps, "step") if max_steps > 0 else (budget_s, "s")
 
@@ -205,14 +217,18 @@ def train_run(cfg: NerfConfig, fr: Frames, idx: list[int], kps, tf: SceneTransfo
             group["lr"] = cfg.lr * 0.1 ** (spent() / total)
         pi = torch.randint(0, len(px.o), (cfg.rays_per_step,), generator=gen, device=dev)
         ki = torch.randint(0, len(kr.o), (cfg.depth_rays_per_step,), generator=gen, device=dev)
-        o = torch.cat([px.o[pi], kr.o[ki]])
-        d = torch.cat([px.d[pi], kr.d[ki]])
+        si = torch.randint(0, len(sr.o), (ns,), generator=gen, device=dev) if ns else None
+        o = torch.cat([px.o[pi], kr.o[ki]] + ([sr.o[si]] if ns else []))
+        d = torch.cat([px.d[pi], kr.d[ki]] + ([sr.d[si]] if ns else []))
         out = render_rays(field, grid, cfg, o, d, train=True)
-        nb = cfg.rays_per_step
+        nb, nk = cfg.rays_per_step, cfg.rays_per_step + cfg.depth_rays_per_step
         l_rgb = torch.mean((out["rgb"][:nb] - px.target[pi]) ** 2)
-        kout = {k: out[k][nb:] for k in ("edges", "weights", "mids")}
-        ce, l1 = depth_losses(kout, kr.target[ki], cfg)
+        ce, l1 = depth_losses({k: out[k][nb:nk] for k in ("edges", "weights", "mids")}, kr.target[ki], cfg)
         loss = l_rgb + cfg.depth_weight * ce + cfg.depth_l1_weight * l1
+        if ns:
+            ce_s, l1_s = depth_losses({k: out[k][nk:] for k in ("edges", "weights", "mids")}, sr.target[si], cfg,
+                                      s_sigma[si])
+            loss = loss + cfg.depth_weight * ce_s + cfg.depth_l1_weight * l1_s
         if "prop_weights" in out:
             loss = loss + cfg.interlevel_weight * interlevel_loss(out["edges"], out["weights"], out["prop_edges"],
                                                                   out["prop_weights"])
@@ -228,7 +244,7 @@ def train_run(cfg: NerfConfig, fr: Frames, idx: list[int], kps, tf: SceneTransfo
         if grid is not None and step >= 32 and step % cfg.grid_update_every == 0:
             grid.update(field)
         if step % cfg.check_every == 0 and step >= 2 * cfg.check_every:
-            _, med_ratio = keypoint_error(field, grid, cfg, kr, n=512, seed=step)
+            _, med_ratio = keypoint_error(field, grid, cfg, check, n=512, seed=step)
             if med_ratio < cfg.collapse_ratio:
                 bar.close()
                 raise RunFailed(f"collapse at step {step}: median rendered keypoint depth is {med_ratio:.2f} × "
@@ -243,7 +259,7 @@ def train_run(cfg: NerfConfig, fr: Frames, idx: list[int], kps, tf: SceneTransfo
                            "grid": grid.state() if grid is not None else {}, "step": step, "elapsed_s": elapsed})
             last_ckpt = time.monotonic()
     bar.close()
-    err, med_ratio = keypoint_error(field, grid, cfg, kr)
+    err, med_ratio = keypoint_error(field, grid, cfg, check)
     if med_ratio < cfg.collapse_ratio:
         raise RunFailed(f"collapse: median rendered keypoint depth {med_ratio:.2f} × the map's")
     return {"field": {k: v.detach().cpu() for k, v in field.state_dict().items()},
@@ -291,6 +307,12 @@ def train_block(cfg: NerfConfig, fr: Frames, blk: Block, held_out: set[int], min
                minutes_per_run=None if max_steps else minutes, steps_per_run=max_steps or None)
     kps = keypoint_depths(fr, idx, cfg)
     n_pts = int(sum(len(z) for _, _, z in kps))
+    stereo = stereo_depth_points(fr, idx, cfg, cfg.seed + blk.index)
+    if cfg.stereo_points_per_frame > 0 and "cam1" in fr.cams:   # a stereo bag: say what stereo gave
+        man["stereo_points"] = int(sum(len(z) for _, _, z, _ in stereo))
+        if not stereo:
+            logger.warning("%s/%s: a stereo bag, but no stereo pair gave valid SGBM depth: the map's points only",
+                           fr.traj, blk.name)
 
     def abandon(reason: str) -> dict:
         logger.warning("%s/%s abandoned: %s", fr.traj, blk.name, reason)
@@ -329,7 +351,7 @@ def train_block(cfg: NerfConfig, fr: Frames, blk: Block, held_out: set[int], min
                 ckpt.data["position"] = [tr, r]
                 try:
                     res = train_run(cfg, fr, idx, kps, tf, minutes * 60, cfg.seed + k, ckpt, state,
-                                    f"{fr.traj}/{blk.name} try {tr} run {r}", max_steps)
+                                    f"{fr.traj}/{blk.name} try {tr} run {r}", max_steps, stereo)
                     res["failure"] = ""
                 except RunFailed as exc:
                     logger.warning("%s/%s try %d run %d failed: %s", fr.traj, blk.name, tr, r, exc)

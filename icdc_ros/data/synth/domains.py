@@ -114,6 +114,9 @@ PRESETS: dict[str, Preset] = {p.name: p for p in (
     # zstd-compressed bags stay well under the 30 MB budget of bags/; cam0 only, so that the budget
     # also holds the NeRF blocks and checkpoints shipped with the sample (stereo: `--preset default`)
     Preset("sample", 200, 100, 50, 110.0, rate_hz=5.0, stereo=False, depth_bits=11),
+    # the sample's first place with both cameras (same poses and depth truth as the sample's P1; cam0 images
+    # equal up to sensor noise): stereo depth supervision of NeRFs at the sample's scale (RESULTS_correspondences)
+    Preset("sample_stereo", 200, 100, 50, 110.0, rate_hz=5.0, stereo=True, depth_bits=11, places=PLACES[:1]),
     Preset("default", 400, 200, 100, 110.0, rate_hz=10.0),
     Preset("test", 96, 48, 8, 14.0, rate_hz=10.0,
            places=(PlaceSpec("P1", "straight", (TrajectorySpec("sunny"), TrajectorySpec("snow", ("barrier",)))),)),
