@@ -23,7 +23,8 @@ class Frames:
     cams: list[str]
     stamps_ns: np.ndarray
     cameras: list[PinholeCamera]
-    T_w_c: np.ndarray                       # N×4×4 (the map's pose when the map has the frame, else the bag's)
+    T_w_c: np.ndarray                       # N×4×4: the map's pose when the map has the frame; a cam1 frame
+                                            # whose cam0 is in the map: that pose × the bag's rig offset; else the bag's
     images: list[np.ndarray]                # H×W or H×W×3 uint8
     obs: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # i → (uv N×2, X_w N×3)
 

@@ -112,7 +112,7 @@ PRESETS: dict[str, Preset] = {p.name: p for p in (
     # the committed sample: 3 places × 3 trajectories, 200×100, 50 frames at 5 Hz over ~110 m; depth
     # rounded to 11 mantissa bits (relative error ≤ 2^-12 = 0.024 %, ≤ 1 cm within 40 m) so that the
     # zstd-compressed bags stay well under the 30 MB budget of bags/; cam0 only, so that the budget
-    # also holds the NeRF blocks and checkpoints shipped with the sample (stereo: `--preset default`)
+    # also holds the NeRF blocks and checkpoints shipped with the sample (stereo: `sample_stereo`, `default`)
     Preset("sample", 200, 100, 50, 110.0, rate_hz=5.0, stereo=False, depth_bits=11),
     # the sample's first place with both cameras (same poses and depth truth as the sample's P1; cam0 images
     # equal up to sensor noise): stereo depth supervision of NeRFs at the sample's scale (RESULTS_correspondences)
