@@ -214,7 +214,7 @@ def render_rays(field: NerfField, grid: OccupancyGrid | None, cfg: NerfConfig, o
     if cfg.sampler == "proposal":
         x = (o_n[:, None] + cm[..., None] * d_n[:, None]).reshape(-1, 3)
         with torch.set_grad_enabled(train and torch.is_grad_enabled()):
-            prop_w, _ = composite(field.proposal.density(x).reshape(cm.shape), ce, dn, cfg.opacity_threshold)
+            prop_w = transmittance(field.proposal.density(x).reshape(cm.shape), ce, dn).weights()
         edges = _sample_pdf(ce, prop_w.detach() + 1e-5, cfg.n_fine + 1, stratified=train).detach()
         edges, _ = torch.sort(edges, -1)
     elif cfg.sampler == "occupancy":
@@ -224,7 +224,7 @@ def render_rays(field: NerfField, grid: OccupancyGrid | None, cfg: NerfConfig, o
             sig = torch.zeros_like(cm)
             if occ.any():
                 sig[occ] = field.density(x[occ])
-            wc, _ = composite(sig, ce, dn, cfg.opacity_threshold)
+            wc = transmittance(sig, ce, dn).weights()
             pdf = wc + occ * (0.01 / n) + 1e-5
         edges = _sample_pdf(ce, pdf, cfg.n_fine + 1, stratified=train).detach()
         edges, _ = torch.sort(edges, -1)

@@ -63,14 +63,12 @@ def consistent_pixels(z_i: np.ndarray, z_j: np.ndarray, cam, T_w_i: np.ndarray, 
     ys, xs = np.nonzero(np.isfinite(z_i))
     X = cam.unproject(np.stack([xs, ys], -1).astype(np.float64), z_i[ys, xs].astype(np.float64))
     T = invert(T_w_j) @ T_w_i
-    Xj = X @ T[:3, :3].T + T[:3, 3]
-    zj = np.maximum(Xj[:, 2], 1e-6)
-    u = np.rint(cam.fx * Xj[:, 0] / zj + cam.cx).astype(np.int64)
-    v = np.rint(cam.fy * Xj[:, 1] / zj + cam.cy).astype(np.int64)
-    ok = (Xj[:, 2] > 1e-3) & (u >= 0) & (u < z_j.shape[1]) & (v >= 0) & (v < z_j.shape[0])
+    uv, zj = cam.project(X @ T[:3, :3].T + T[:3, 3])
+    ok = (zj > 1e-3) & cam.in_image(uv)
+    nearest = np.rint(uv[ok]).astype(np.int64)
     dj = np.full(len(X), np.nan)
-    dj[ok] = z_j[v[ok], u[ok]]
-    with np.errstate(invalid="ignore"):
+    dj[ok] = z_j[nearest[:, 1], nearest[:, 0]]
+    with np.errstate(divide="ignore", invalid="ignore"):
         good = np.abs(fB / zj - fB / dj) <= tol_px
     out = np.zeros(z_i.shape, bool)
     out[ys[good], xs[good]] = True
