@@ -8,6 +8,14 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 export TORCHINDUCTOR_CACHE_DIR ?= $(CURDIR)/.cache/inductor
 export TORCH_HOME ?= $(CURDIR)/.cache/torch
 export PYTHONUNBUFFERED := 1
+# The official R2D2 weights beside a development checkout (../shared/data): development and CI runs
+# use them and never download; elsewhere they are fetched into ~/.cache/icdc_ros/ on first use.
+SHARED_R2D2_WEIGHTS := $(abspath $(CURDIR)/../shared/data/r2d2/r2d2_WASF_N16.pt)
+ifeq ($(origin ICDC_R2D2_WEIGHTS),undefined)
+ifneq ($(wildcard $(SHARED_R2D2_WEIGHTS)),)
+export ICDC_R2D2_WEIGHTS := $(SHARED_R2D2_WEIGHTS)
+endif
+endif
 
 .PHONY: demo test venv sample sample-nerf bench clean
 

@@ -6,7 +6,7 @@ from setuptools import find_packages, setup
 PACKAGE = "icdc_ros"
 
 # One executable per ROS 2 node (`ros2 run icdc_ros <node>`); each node module has a main().
-NODES = ["bag_player", "correspondence_generator", "depth_renderer", "extractor_trainer", "localizer"]
+NODES = ["bag_player", "correspondence_generator", "depth_renderer", "extractor_trainer", "live_view", "localizer"]
 
 setup(
     name=PACKAGE,
@@ -16,6 +16,7 @@ setup(
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", glob("config/*.yaml")),
+        (f"share/{PACKAGE}/launch", glob("launch/*.py")),  # ros2 launch icdc_ros <file>.launch.py (+ icdc_launch.py)
         (f"share/{PACKAGE}/launch_scripts", glob("launch_scripts/*.py")),
     ],
     install_requires=["setuptools"],

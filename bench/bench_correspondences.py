@@ -34,7 +34,7 @@ import torch
 import torch.nn.functional as F
 
 from icdc_ros.correspondence import dense_correspondences
-from icdc_ros.correspondence.quality import street_depth, street_poses
+from icdc_ros.evaluation.correspondence_quality import street_depth, street_poses
 from icdc_ros.geometry import PinholeCamera
 from icdc_ros.utils import cpu_model, median_ms
 
@@ -177,7 +177,7 @@ def plot_dense_pair(path: Path, fi, fj, Di, Dj, title: str) -> int:
 def quality(png_dir: Path) -> list[str]:
     """Quality on the synthetic sample (P1, 3 trajectories, the 6 m rule), α/β table, forward motion, pictures."""
     from icdc_ros.correspondence.plots import plot_pair
-    from icdc_ros.correspondence.quality import quality_table
+    from icdc_ros.evaluation.correspondence_quality import quality_table
     from icdc_ros.correspondence.sources import DenseDepthSource
 
     pairs = sample_pairs()
@@ -210,7 +210,7 @@ def quality(png_dir: Path) -> list[str]:
     Di, Dj = street_depth(cam, Ti), street_depth(cam, Tj)
     Dj_bad = Dj.copy()
     Dj_bad[30:70, 70:130] *= 0.6  # a floater: J's depth 40 % short in the centre
-    from icdc_ros.correspondence.quality import score_matches, true_targets
+    from icdc_ros.evaluation.correspondence_quality import score_matches, true_targets
 
     gt = true_targets(Di, Dj, cam.K, cam.K, Ti, Tj)
     rows += ["Forward motion (street, J 2 m ahead of I, J's depth 40 % short in a 60×40 centre window):", "",
@@ -266,7 +266,7 @@ def quality_learned(png: Path, nerf: Path | None, nerf_depth: Path | None, map_d
                     place: Path = Path("bags/P1")) -> tuple[list[str], dict]:
     """Quality of NeRF depth (α/β table; with ``spreads``, also NeRF depth kept only where its termination
     spread is ≤ tau · depth) and sparse-map depth on the sample pairs, beside true depth (the oracle)."""
-    from icdc_ros.correspondence.quality import quality_table
+    from icdc_ros.evaluation.correspondence_quality import quality_table
     from icdc_ros.correspondence.sources import (EDGE_RATIO, DenseDepthSource, FileDepth, SparseMapSource,
                                                  drop_depth_edges)
 

@@ -30,12 +30,13 @@ Appends a section to bench/RESULTS_localization.md (``--no-write``: print only).
 from __future__ import annotations
 
 import argparse
+import importlib
+import importlib.util
 import json
 import os
 import shutil
 import sys
 import time
-from contextlib import contextmanager
 from pathlib import Path
 
 import h5py
@@ -83,13 +84,19 @@ def place(workdir: Path, w: int, h: int, frames: int, domains: list[str]) -> Pat
     return out / "bags" / "P1"
 
 
-@contextmanager
-def hloc_on_path(hloc_dir: Path):
-    sys.path.insert(0, str(hloc_dir))
-    try:
-        yield
-    finally:
-        sys.path.remove(str(hloc_dir))
+def import_hloc(hloc_dir: Path):
+    """The ``hloc`` package of a checkout outside the tree (``hloc_dir/hloc``), loaded with importlib
+    (sys.path is left alone); its submodules then import as ``hloc.*``."""
+    if "hloc" not in sys.modules:
+        pkg = Path(hloc_dir) / "hloc"
+        if not (pkg / "__init__.py").is_file():
+            raise SystemExit(f"no hloc package at {pkg} (see this file's docstring)")
+        spec = importlib.util.spec_from_file_location("hloc", pkg / "__init__.py",
+                                                      submodule_search_locations=[str(pkg)])
+        module = importlib.util.module_from_spec(spec)
+        sys.modules["hloc"] = module
+        spec.loader.exec_module(module)
+    return importlib.import_module("hloc")
 
 
 def export_for_hloc(d: Path, map_dir: Path, m, ex, queries, retrieved: dict[str, list[int]], ratio) -> dict[str, set]:
@@ -131,11 +138,11 @@ class HlocSide:
     ``query(name)``: its own ``pose_from_cluster`` with ``QueryLocalizer.localize`` timed (PnP)."""
 
     def __init__(self, hloc_dir: Path, d: Path, model: Path, cfg: PoseConfig, names: list[str]):
-        with hloc_on_path(hloc_dir):
-            import logging
+        import logging
 
-            from hloc import localize_sfm
-            from hloc.utils.parsers import parse_image_lists, parse_retrieval
+        import_hloc(hloc_dir)
+        from hloc import localize_sfm
+        from hloc.utils.parsers import parse_image_lists, parse_retrieval
         logging.getLogger("hloc").setLevel(logging.WARNING)
         self.d, self.cfg, self.lsfm = d, cfg, localize_sfm
         t0 = time.perf_counter()
@@ -249,7 +256,7 @@ def section(results: list[dict], args, cmd: str, wall: float, load0: str, load1:
          f"Machine: {cpu_model()}, {os.cpu_count()} cores, shared with other engineers' jobs: load average "
          f"{load0} at the start, {load1} at the end (1/5/15 min) — absolute figures are inflated and noisy, "
          "ratios in one run are the comparable part. CPU only; pycolmap "
-         f"{pycolmap.__version__}; hloc {hloc_commit} (checkout outside the tree, `localize_sfm` imported via sys.path).",
+         f"{pycolmap.__version__}; hloc {hloc_commit} (checkout outside the tree, `localize_sfm` imported with importlib).",
          f"Place: straight road, trajectories {', '.join(args.domains)} × {args.frames} frames at 5 Hz (~2.2 m apart); "
          f"map = the {args.domains[0]} even frames triangulated with their true poses; queries = the odd frames of every "
          "trajectory (intra / cross; \"–\" below = no cross queries), each "

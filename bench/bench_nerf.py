@@ -9,7 +9,7 @@ budget. Each (sampler, minutes) pair is its own training run (the learning rate 
 so a shorter run is not a prefix of a longer one). "Time to the same error" compares the default's curve
 with the naive sampler's error at the longest budget (log-time interpolation).
 
-The map is the TEST stand-in (icdc_ros.nerf.testmap: 300 pixels per frame of the true depth, 1 % noise)
+The map is the TEST stand-in (icdc_ros.evaluation.truth_map: 300 pixels per frame of the true depth, 1 % noise)
 placed at the true poses, so that the NeRF is measured alone; one more run places it at the bag's
 GNSS + VIO poses (what a recording's map gives) and renders there. Writes bench/RESULTS_nerf.md,
 bench/nerf_quality_vs_time.png and bench/nerf_depth_<run>.png.
@@ -27,10 +27,10 @@ from pathlib import Path
 
 import torch
 
-from icdc_ros.nerf.config import NerfConfig
-from icdc_ros.nerf.evaluate import evaluate
-from icdc_ros.nerf.testmap import write_truth_map
-from icdc_ros.nerf.train import threads_from_env, train
+from icdc_ros.evaluation.nerf_depth import evaluate
+from icdc_ros.evaluation.truth_map import write_truth_map
+from icdc_ros.nerf.config import NerfConfig, threads_from_env
+from icdc_ros.nerf.train import train
 from icdc_ros.utils import cpu_model, setup_logging
 
 REPO = Path(__file__).resolve().parents[1]

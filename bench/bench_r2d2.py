@@ -5,7 +5,8 @@
 Each implementation runs in its own subprocess (so that peak RSS, ``ru_maxrss``, is its own), on
 the same image, weights (../shared/data/r2d2/r2d2_WASF_N16.pt), 5000 keypoints, default multiscale
 settings, the same torch thread count. The official code is never copied into this repository:
-check it out outside the tree (``fetch github:naver/r2d2``, ``git clone`` to /tmp/r2d2_official).
+check it out outside the tree (``fetch github:naver/r2d2``, ``git clone`` to /tmp/r2d2_official); the
+official child process finds it on its PYTHONPATH.
 Its data loader imports two torchvision transforms; torchvision is not installed beside our torch,
 so the child process injects a tiny stand-in ``torchvision.transforms`` module (below).
 """
@@ -73,8 +74,7 @@ def fake_torchvision() -> None:
 
 
 def child_official(args) -> dict:
-    fake_torchvision()
-    sys.path.insert(0, str(args.official))
+    fake_torchvision()  # the checkout comes in through PYTHONPATH (run_child)
     import torch
     from PIL import Image
 
@@ -100,8 +100,9 @@ def child_official(args) -> dict:
 def child_ours(args) -> dict:
     import torch
 
+    from icdc_ros.evaluation.timing import r2d2_breakdown as breakdown
     from icdc_ros.features.extract import read_image
-    from icdc_ros.features.r2d2 import R2D2Extractor, breakdown
+    from icdc_ros.features.r2d2 import R2D2Extractor
 
     ex = R2D2Extractor(WEIGHTS, max_keypoints=args.top_k, device="cpu")
     times, cpu = [], []
@@ -118,8 +119,9 @@ def run_child(which: str, args, save: Path) -> dict:
     cmd = [sys.executable, __file__, "--child", which, "--image", str(args.image), "--official", str(args.official),
            "--repeat", str(args.repeat), "--top-k", str(args.top_k), "--save", str(save)]
     t0 = time.perf_counter()
+    path = [str(args.official), str(REPO)] if which == "official" else [str(REPO)]  # extract.py, tools/ of naver/r2d2
     out = subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=REPO,
-                         env=dict(os.environ, PYTHONPATH=str(REPO)))
+                         env=dict(os.environ, PYTHONPATH=os.pathsep.join(path)))
     res = json.loads(out.stdout.strip().splitlines()[-1])
     res["process_wall_s"] = time.perf_counter() - t0
     return res

@@ -25,10 +25,9 @@ import cv2
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from icdc_ros.correspondence.dataset import write_frame, write_pair  # noqa: E402
-from icdc_ros.features.dataset import CorrespondenceDataset, identity_matches  # noqa: E402
-from icdc_ros.features.train import DEVICE_DEFAULTS, TrainConfig, Trainer, native_bf16  # noqa: E402
+from icdc_ros.correspondence.dataset import write_frame, write_pair
+from icdc_ros.features.dataset import CorrespondenceDataset, identity_matches
+from icdc_ros.features.train import DEVICE_DEFAULTS, TrainConfig, Trainer, native_bf16
 from icdc_ros.utils import cpu_model
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"

@@ -26,7 +26,6 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 
@@ -94,7 +93,7 @@ def check_dense() -> dict:
     import torch
 
     from icdc_ros.correspondence.dense import dense_correspondences
-    from icdc_ros.correspondence.quality import street_depth, street_poses
+    from icdc_ros.evaluation.correspondence_quality import street_depth, street_poses
     from icdc_ros.geometry.camera import PinholeCamera
 
     cam = PinholeCamera(400, 200, 250.0, 250.0, 199.5, 99.5)

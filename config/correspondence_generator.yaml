@@ -1,9 +1,9 @@
 # correspondence_generator parameters
 # (ros2 run icdc_ros correspondence_generator --ros-args --params-file config/correspondence_generator.yaml)
 # Descriptions: icdc_ros/nodes/correspondence_generator.py (PARAMS) or `ros2 param describe`.
-correspondence_generator:
+/**:  # any node name and namespace this file is given to (--ros-args -r __ns:=/robot ...)
   ros__parameters:
-    trajectories: ["P1_dusk", "P1_snow", "P1_sunny"]   # topic namespaces /<traj>/...
+    trajectories: ["P1_dusk", "P1_snow", "P1_sunny"]   # topics <traj>/... (relative to the namespace)
     places: []                          # TRAJ=PLACE; unlisted trajectories read their latched domain topic
     output_dir: "correspondences"       # dataset directory (DESIGN §5)
     source_name: "nerf"                 # recorded with each pair (nerf | truth | depth)
@@ -29,3 +29,5 @@ correspondence_generator:
     qos_depth: 30
     diagnostics_period_s: 2.0
     executor: "events"
+    qos_profile: "sensor_data"          # sensor_data (best-effort: matches any publisher) | reliable
+    image_transport: "raw"              # raw | compressed (<image topic>/compressed, png or jpeg)

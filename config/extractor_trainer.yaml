@@ -1,6 +1,6 @@
 # extractor_trainer parameters (ros2 run icdc_ros extractor_trainer --ros-args --params-file config/extractor_trainer.yaml)
 # Descriptions: icdc_ros/nodes/extractor_trainer.py (PARAMS) or `ros2 param describe /extractor_trainer <name>`.
-extractor_trainer:
+/**:  # any node name and namespace this file is given to (--ros-args -r __ns:=/robot ...)
   ros__parameters:
     data_dirs: ["data/correspondences"]
     out_dir: "checkpoints/extractor"
@@ -28,5 +28,5 @@ extractor_trainer:
     freeze_layers: 0
     cross_peaky: false
     cross_reliability_grad: false
-    pairs_topic: "/correspondences/pairs"
-    checkpoint_topic: "/extractor/checkpoint"
+    pairs_topic: "correspondences/pairs"
+    checkpoint_topic: "extractor/checkpoint"

@@ -22,7 +22,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "refine-map": ("icdc_ros.sfm.refine", "refine the joint map of a place (and per-pair maps) from bags"),
     "train-nerf": ("icdc_ros.nerf.train", "train per-domain block NeRFs with sparse depth supervision"),
     "render-depth": ("icdc_ros.nerf.render", "render z-depth from block NeRFs into DESIGN §5 depth files"),
-    "eval-depth": ("icdc_ros.nerf.evaluate", "depth-quality report of block NeRFs on held-out frames"),
+    "eval-depth": ("icdc_ros.evaluation.nerf_depth", "depth-quality report of block NeRFs on held-out frames"),
     "correspondences": ("icdc_ros.correspondence.generate", "build a correspondence dataset from a depth source"),
     "extract": ("icdc_ros.features.extract", "extract local features into an hloc-layout features.h5"),
     "train-extractor": ("icdc_ros.features.train", "train an extractor (R2D2, SiLK) on correspondence datasets"),
@@ -76,8 +76,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(module.run(args) or 0)
     except InputError as exc:
-        logger.error("%s", exc)
+        logger.error("%s", one_line(str(exc)))
         return 2
+    except OSError as exc:  # a file the verb was pointed at cannot be opened: the user's input, not a bug
+        if exc.filename is None:
+            raise
+        logger.error("%s: %s", exc.filename, one_line(exc.strerror or str(exc)))
+        return 2
+
+
+def one_line(text: str) -> str:
+    """A message on one line (the CLI reports bad input in one line, never a traceback)."""
+    return " ".join(line.strip() for line in str(text).splitlines() if line.strip())
 
 
 if __name__ == "__main__":

@@ -18,7 +18,6 @@ from pathlib import Path
 
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 import rclpy  # noqa: E402
 from rclpy.node import Node  # noqa: E402

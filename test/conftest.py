@@ -1,7 +1,10 @@
-"""Shared fixtures. Tests that read ../shared/data skip cleanly when it is absent."""
+"""Shared fixtures. Tests that read ../shared/data skip cleanly when it is absent; tests that need the
+official R2D2 weights take the ``r2d2_weights`` fixture and skip without them. No test downloads them:
+$ICDC_R2D2_WEIGHTS_URL names a missing local file, so a resolution that would download fails fast."""
 from __future__ import annotations
 
 import os
+import random
 from pathlib import Path
 
 import pytest
@@ -10,8 +13,15 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
 
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+# A domain of this session's own: another ROS process on the machine (a second test run, a demo) cannot
+# leak messages into the in-process graphs of the tests (LOCALHOST discovery still sees every local process).
+os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randrange(1, 101)))
 os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", str(REPO / ".cache" / "inductor"))
 os.environ.setdefault("TORCH_HOME", str(REPO / ".cache" / "torch"))
+# As the Makefile does: a development checkout uses the weights in ../shared/data (a user's clone has none).
+if not os.environ.get("ICDC_R2D2_WEIGHTS") and (SHARED_DATA / "r2d2" / "r2d2_WASF_N16.pt").is_file():
+    os.environ["ICDC_R2D2_WEIGHTS"] = str(SHARED_DATA / "r2d2" / "r2d2_WASF_N16.pt")
+os.environ["ICDC_R2D2_WEIGHTS_URL"] = "file:///nonexistent/icdc-tests-never-download/r2d2_WASF_N16.pt"
 
 
 @pytest.fixture(scope="session")
@@ -20,6 +30,17 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip("../shared/data is absent (a user's clone): real-data test skipped")
     return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def r2d2_weights() -> Path:
+    """The official R2D2 weights ($ICDC_R2D2_WEIGHTS or the user cache, never downloaded), or skip."""
+    from icdc_ros.features.weights import find_r2d2_weights
+
+    path = find_r2d2_weights()
+    if path is None:
+        pytest.skip("no official R2D2 weights ($ICDC_R2D2_WEIGHTS or ~/.cache/icdc_ros/r2d2_WASF_N16.pt): test skipped")
+    return path
 
 
 @pytest.fixture(scope="session")

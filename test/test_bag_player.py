@@ -239,6 +239,30 @@ def test_loop_repeats_until_stopped(ros, bags):
     assert stamps[2 * N:2 * N + 3] == [stamp("A", i) for i in range(3)]
 
 
+def test_loop_with_shifted_stamps_publishes_new_frames(ros, bags):
+    """max_loops passes, then done; pass k's header stamps (and /clock) are k × (duration + 1 s) later,
+    the rest of each message as in the bag; the latched domain (no header) plays as it is."""
+    from icdc_ros.data.player import LOOP_GAP_NS
+
+    rec, node, _ = replay([bags["A"]], {"rate": 0.0, "loop": True, "max_loops": 3, "shift_stamps": True,
+                                        "topics": [*KINDS, "domain"]},
+                          all_topics(("/A",), KINDS))
+    assert node.done.done() and node.sent == 3 * (1 + 3 * N) and not node.errors
+    shift = (N - 1) * PERIOD_NS + LOOP_GAP_NS
+    for kind in KINDS:
+        got = rec.of(kind)
+        assert len(got) == 3 * N
+        for k in range(3):
+            for i in range(N):
+                t, m = got[k * N + i]
+                assert convert.header_stamp_ns(m.header) == stamp("A", i) + k * shift
+                m.header.stamp = convert.stamp_to_ros(stamp("A", i))  # the rest is the bag's message
+                check_frame((t, m), "A", i, kind)
+    assert rec.clock[-1] == stamp("A", N - 1) + 2 * shift
+    seq = list(Player(PlayerConfig([bags["A"]], topics=["camera/image_raw"], loop=True, max_loops=2)))
+    assert [it.stamp_ns for it in seq] == [stamp("A", i) for i in range(N)] * 2  # without the shift: repeated
+
+
 @pytest.mark.parametrize("rate,executor", [(1.0, "single"), (2.0, "single"), (2.0, "events")])
 def test_rate_paces_real_time(ros, bags, rate, executor):
     rec, node, _ = replay([bags["A"]], {"rate": rate}, all_topics(("/A",), KINDS[:1]), executor=executor)
@@ -280,7 +304,7 @@ def test_truncated_and_missing_bags_are_skipped(ros, bags, tmp_path):
     bad = tmp_path / "truncated"
     shutil.copytree(bags["B"], bad)
     mcap = next(bad.glob("*.mcap"))
-    mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size // 2])
+    mcap.write_bytes(mcap.read_bytes()[:200])  # cut inside its first chunk: nothing complete to replay
     (tmp_path / "notabag").mkdir()
     rec, node, _ = replay([bags["A"], bad, tmp_path / "missing", tmp_path / "notabag", bags["B"]], {"rate": 0.0},
                           all_topics(kinds=KINDS[:1]))
@@ -302,7 +326,7 @@ def test_bad_configuration_logs_and_finishes(ros, bags):
 
 def test_config_yaml_loads_into_node(ros):
     path = REPO / "config" / "bag_player.yaml"
-    expected = yaml.safe_load(path.read_text())["bag_player"]["ros__parameters"]
+    expected = yaml.safe_load(path.read_text())["/**"]["ros__parameters"]  # any node name, any namespace
     node = BagPlayerNode(parameter_overrides=load_parameter_file(path, "bag_player"))
     try:
         for name, value in expected.items():

@@ -104,3 +104,78 @@ def test_atomic_write_gives_normal_file_mode(tmp_path):
     umask = os.umask(0)
     os.umask(umask)
     assert stat.S_IMODE(os.stat(tmp_path / "x.txt").st_mode) == 0o666 & ~umask
+
+
+def _ramp(i: int, color: bool) -> np.ndarray:
+    y, x = np.mgrid[0:32, 0:64]
+    mono = ((x * 3 + y * 5 + 11 * i) % 256).astype(np.uint8)
+    return np.stack([mono, 255 - mono, (mono // 2)], axis=-1) if color else mono
+
+
+def test_compressed_topics_read_as_raw_images(tmp_path):
+    """A bag recorded compressed reads like a raw one: X/compressed comes as sensor_msgs/Image on X
+    (png pixels exact, same header); decompress=False or naming X/compressed gives it as stored."""
+    bag = tmp_path / "C"
+    with bagio.BagWriter(bag, {"icdc.trajectory": "C"}) as w:
+        for i in range(3):
+            s = 1_000 + i
+            w.write("/C/camera/image_raw/compressed", bagio.COMPRESSED_IMAGE, s,
+                    bagio.compressed_image_msg(_ramp(i, True), s, "C_cam0", "png"))
+            w.write("/C/camera1/image_raw/compressed", bagio.COMPRESSED_IMAGE, s,
+                    bagio.compressed_image_msg(_ramp(i, False), s, "C_cam1", "jpeg"))
+            w.write("/C/camera/pose", bagio.POSE_STAMPED, s, bagio.pose_msg(np.eye(4), s))
+    assert bagio.bag_topics(bag) == {"/C/camera/image_raw": bagio.IMAGE, "/C/camera1/image_raw": bagio.IMAGE,
+                                     "/C/camera/pose": bagio.POSE_STAMPED}
+    assert bagio.bag_topics(bag, decompress=False)["/C/camera/image_raw/compressed"] == bagio.COMPRESSED_IMAGE
+    msgs = list(bagio.iter_bag(bag, ["/C/camera/image_raw"]))
+    assert [m.stamp_ns for m in msgs] == [1_000, 1_001, 1_002]
+    for i, m in enumerate(msgs):
+        assert (m.topic, m.msgtype) == ("/C/camera/image_raw", bagio.IMAGE)
+        img = m.decode()
+        assert img.encoding == "rgb8" and img.header.frame_id == "C_cam0" and bagio.stamp_ns_of(img.header) == 1_000 + i
+        np.testing.assert_array_equal(bagio.image_from_msg(img), _ramp(i, True))
+        assert m.data == bagio.serialize(bagio.image_msg(_ramp(i, True), 1_000 + i, "C_cam0"), bagio.IMAGE)
+    jpeg = [bagio.image_from_msg(m.decode()) for m in bagio.iter_bag(bag, ["/C/camera1/image_raw"])]
+    assert len(jpeg) == 3 and all(np.abs(a.astype(int) - _ramp(i, False)).mean() < 3 for i, a in enumerate(jpeg))
+    # as stored
+    stored = list(bagio.iter_bag(bag, ["/C/camera/image_raw/compressed"]))
+    assert len(stored) == 3 and all(m.msgtype == bagio.COMPRESSED_IMAGE for m in stored)
+    assert stored[0].decode().format == "rgb8; png compressed bgr8"
+    assert {m.topic for m in bagio.iter_bag(bag, decompress=False)} == {
+        "/C/camera/image_raw/compressed", "/C/camera1/image_raw/compressed", "/C/camera/pose"}
+    assert {m.topic for m in bagio.iter_bag(bag)} == {"/C/camera/image_raw", "/C/camera1/image_raw", "/C/camera/pose"}
+
+
+def test_raw_topic_wins_over_its_compressed_twin(tmp_path):
+    """A bag with both X and X/compressed yields X once as raw, X/compressed only when asked for."""
+    bag = tmp_path / "D"
+    with bagio.BagWriter(bag) as w:
+        w.write("/D/camera/image_raw", bagio.IMAGE, 5, bagio.image_msg(_ramp(0, False), 5, "D_cam0"))
+        w.write("/D/camera/image_raw/compressed", bagio.COMPRESSED_IMAGE, 5,
+                bagio.compressed_image_msg(_ramp(1, False), 5, "D_cam0", "png"))
+    msgs = list(bagio.iter_bag(bag))
+    assert [(m.topic, m.msgtype) for m in msgs] == [("/D/camera/image_raw", bagio.IMAGE),
+                                                    ("/D/camera/image_raw/compressed", bagio.COMPRESSED_IMAGE)]
+    np.testing.assert_array_equal(bagio.image_from_msg(msgs[0].decode()), _ramp(0, False))
+    assert len(list(bagio.iter_bag(bag, ["/D/camera/image_raw"]))) == 1
+
+
+def test_undecodable_compressed_record_is_an_input_error(tmp_path):
+    bag = tmp_path / "E"
+    with bagio.BagWriter(bag) as w:
+        w.write("/E/camera/image_raw/compressed", bagio.COMPRESSED_IMAGE, 7,
+                bagio.CompressedImage(header=bagio.header(7, "E_cam0"), format="jpeg",
+                                      data=np.frombuffer(b"\xff\xd8 not really", np.uint8)))
+    (m,) = bagio.iter_bag(bag, ["/E/camera/image_raw"])
+    with pytest.raises(InputError, match=r"/E/camera/image_raw/compressed at 7 ns: .*not a decodable"):
+        m.decode()
+
+
+def test_image_msg_named_layouts():
+    rgb = _ramp(0, True)
+    bgr = bagio.image_msg(rgb[..., ::-1], 1, "f", encoding="bgr8")
+    assert bgr.encoding == "bgr8"
+    np.testing.assert_array_equal(bagio.image_from_msg(bgr), rgb)
+    assert bagio.image_msg(np.zeros((2, 2), np.uint16), 1, "f", encoding="16UC1").encoding == "16UC1"
+    with pytest.raises(InputError, match="does not fit"):
+        bagio.image_msg(np.zeros((2, 2), np.uint8), 1, "f", encoding="rgb8")

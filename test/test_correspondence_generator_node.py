@@ -46,8 +46,8 @@ def read(data_dir: Path) -> dict[tuple[str, str], np.ndarray]:
 
 def write_truth_depth_files(out: Path) -> Path:
     """The bags' ground_truth/depth as DESIGN §5 depth files (what icdc render-depth writes)."""
+    from icdc_ros.evaluation.truth_map import truth_depths
     from icdc_ros.nerf.render import write_depth, write_intrinsics
-    from icdc_ros.nerf.testmap import truth_depths
     from icdc_ros.sfm.frames import load_trajectory
 
     for bag in BAGS:
@@ -84,7 +84,7 @@ def test_node_equals_offline_twin(ros, tmp_path, kind):
         Parameter("pose_topic", value="ground_truth/pose"), Parameter("source_name", value=kind),
         Parameter("edge_ratio", value=1.2),
         Parameter("ref_spacing_m", value=float(SPACING)), Parameter("flush_idle_s", value=0.5),
-        Parameter("diagnostics_period_s", value=0.2)])
+        Parameter("diagnostics_period_s", value=0.2), Parameter("qos_profile", value="reliable")])  # every frame
     got: dict[str, list] = {"cloud": [], "pairs": []}
     probe = Node("probe")
     probe.create_subscription(PointCloud2, "/correspondences", got["cloud"].append, reliable_qos(100))

@@ -14,7 +14,7 @@ import pytest
 from icdc_ros.cli import main as icdc
 from icdc_ros.correspondence import dense_correspondences
 from icdc_ros.correspondence.generate import bag_frames
-from icdc_ros.correspondence.quality import score_matches, true_targets
+from icdc_ros.evaluation.correspondence_quality import score_matches, true_targets
 from icdc_ros.correspondence.sources import (DenseDepthSource, FileDepth, HomographySource, NerfDepth,
                                              SparseMapSource, make_source, truth_depth)
 from icdc_ros.features.dataset import CorrespondenceDataset

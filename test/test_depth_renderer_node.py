@@ -30,7 +30,7 @@ pytestmark = pytest.mark.timeout(240, method="thread")
 
 @pytest.fixture(scope="module")
 def nerf_dir(tmp_path_factory) -> Path:
-    from icdc_ros.nerf.testmap import write_truth_map
+    from icdc_ros.evaluation.truth_map import write_truth_map
     from icdc_ros.nerf.train import train
 
     root = tmp_path_factory.mktemp("nerf_node")
@@ -63,7 +63,7 @@ def test_node_publishes_depth_equal_to_offline_twin(nerf_dir):
     try:
         renderer = DepthRendererNode(parameter_overrides=[
             Parameter("nerf_dir", value=str(nerf_dir)), Parameter("render_scale", value=scale),
-            Parameter("queue_size", value=50)])
+            Parameter("queue_size", value=50), Parameter("qos_profile", value="reliable")])  # every frame
         rec = Recorder(traj)
         player = BagPlayerNode(parameter_overrides=[
             Parameter("bags", value=[str(BAG)]), Parameter("rate", value=0.0), Parameter("qos_depth", value=50),

@@ -50,7 +50,7 @@ def test_unknown_method_and_single_place_refused(synth_split_dir, synth_test_dir
 
 
 @pytest.mark.timeout(600)
-def test_experiment_end_to_end(synth_split_dir, shared_data, tmp_path, one_torch_thread):
+def test_experiment_end_to_end(synth_split_dir, r2d2_weights, tmp_path, one_torch_thread):
     """Tiny run of three methods with two seeds: every number of report.json is traceable to the
     per-run benchmark files, the gap reduction follows the paper's formula, --resume reuses the runs."""
     from icdc_ros.cli import main
@@ -60,7 +60,7 @@ def test_experiment_end_to_end(synth_split_dir, shared_data, tmp_path, one_torch
     argv = ["experiment", "--bags", str(synth_split_dir / "bags"), "--out", str(out), "--methods", *methods,
             "--seeds", "2", "--r2d2-steps", "1", "--silk-steps", "1", "--nerf-minutes", "0.05",
             "--nerf-config", NERF_TINY,
-            "--r2d2-weights", str(shared_data / "r2d2" / "r2d2_WASF_N16.pt"), "--r2d2-options", '{"min_size": 32}',
+            "--r2d2-weights", str(r2d2_weights), "--r2d2-options", '{"min_size": 32}',
             "--max-keypoints", "256", "--render-scale", "0.5"]
     assert main(argv) == 0
     rep = json.loads((out / "report.json").read_text())

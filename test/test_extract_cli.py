@@ -46,9 +46,9 @@ def test_registry_protocol(random_weights):
         build_extractor("sift2")
 
 
-def test_writes_hloc_layout_gray_and_rgb(images, tmp_path, shared_data):
+def test_writes_hloc_layout_gray_and_rgb(images, tmp_path, r2d2_weights):
     out = tmp_path / "features.h5"
-    weights = shared_data / "r2d2/r2d2_WASF_N16.pt"
+    weights = r2d2_weights
     assert _run("--extractor", "r2d2", "--weights", weights, "--max-keypoints", 300, "--device", "cpu",
                 "--out", out, images / "gray.png", images / "rgb.png") == 0
     assert sorted(list_names(out)) == ["gray.png", "rgb.png"]

@@ -194,3 +194,35 @@ def test_image_size_must_match_calibration(sample, tmp_path):
     with pytest.raises(InputError, match="image is 800×400, calibration says 640×480"):
         import_recording(rec, calib, tmp_path / "bag")
     assert not (tmp_path / "bag").exists()
+
+
+@pytest.mark.parametrize("codec", ["png", "jpeg"])
+def test_compressed_import_reads_back_as_raw(codec, sample, bag, tmp_path):
+    """``--compressed``: camera images as CompressedImage on <image topic>/compressed; through bagio the
+    bag reads like the raw one (png: every message byte for byte; jpeg: the same but close pixels)."""
+    rec, calib = sample
+    out = tmp_path / f"bag_{codec}"
+    assert cli.main(["import-4seasons", str(rec), "--calibration", str(calib), "--out", str(out),
+                     "--compressed", codec]) == 0
+    stored = bagio.bag_topics(out, decompress=False)
+    t = lambda name: bagio.topic(TRAJ, name)
+    for ns in ("camera", "camera1"):
+        assert stored[t(f"{ns}/image_raw/compressed")] == bagio.COMPRESSED_IMAGE and t(f"{ns}/image_raw") not in stored
+    fmt = {m.decode().format for m in bagio.iter_bag(out, [t("camera/image_raw/compressed")])}
+    assert fmt == {f"mono8; {codec} compressed mono8"}
+    assert bagio.bag_metadata(out)["icdc.image_format"] == codec
+    assert "icdc.image_format" not in bagio.bag_metadata(bag)
+    assert bagio.bag_topics(out) == bagio.bag_topics(bag)
+    ours = [(m.topic, m.msgtype, m.stamp_ns, m) for m in bagio.iter_bag(out)]
+    raw = [(m.topic, m.msgtype, m.stamp_ns, m) for m in bagio.iter_bag(bag)]
+    assert [r[:3] for r in ours] == [r[:3] for r in raw] and len(ours) == 6 * FRAMES + 1
+    for (topic, _, _, a), (_, _, _, b) in zip(ours, raw):
+        if not topic.endswith("image_raw") or codec == "png":
+            assert a.data == b.data
+        else:
+            x, y = bagio.image_from_msg(a.decode()), bagio.image_from_msg(b.decode())
+            assert x.shape == y.shape == (400, 800)
+            assert np.abs(x.astype(int) - y.astype(int)).mean() < 2.0
+    if codec == "jpeg":  # and it is smaller than the raw images
+        size = lambda p: sum(f.stat().st_size for f in p.glob("*.mcap"))
+        assert size(out) < size(bag) / 2

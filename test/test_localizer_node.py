@@ -52,6 +52,11 @@ def sift_map(tmp_path_factory) -> Path:
     return save_map(tmp_path_factory.mktemp("map") / "ref", m, rec, bags=[BAG])
 
 
+def make_node(**params) -> LocalizerNode:
+    """The node under test, subscribing reliably (every frame, as the twin; the default is best effort)."""
+    return LocalizerNode(parameter_overrides=[Parameter(k, value=v) for k, v in {"qos_profile": "reliable", **params}.items()])
+
+
 def run_node(node, extra_nodes=(), topics=("camera/image_raw", "camera/camera_info"), timeout=60.0, on_frame=None):
     got: dict[str, list] = {"pose": [], "diag": []}
     probe = Node("probe")
@@ -74,9 +79,7 @@ def test_node_equals_twin_and_localizes_held_out_frames(ros, sift_map, tmp_path)
     twin = tmp_path / "twin"
     assert icdc(["localize", "--map", str(sift_map), "--bag", str(BAG), "--extractor", "sift", "--max-keypoints", "1024",
                  "--k", "5", "--out", str(twin)]) == 0
-    node = LocalizerNode(parameter_overrides=[
-        Parameter("map_dir", value=str(sift_map)), Parameter("trajectory", value=TRAJ),
-        Parameter("max_keypoints", value=1024), Parameter("k", value=5)])
+    node = make_node(map_dir=str(sift_map), trajectory=TRAJ, max_keypoints=1024, k=5)
     got = run_node(node)
     assert not node.errors and len(node.results) == 50
     theirs = read_poses_txt(twin / "poses.txt")
@@ -122,13 +125,13 @@ def _r2d2_checkpoints(tmp_path, official: Path) -> tuple[Path, Path]:
     return official, b
 
 
-def test_checkpoint_swap_never_mixes_networks(ros, shared_data, tmp_path):
+def test_checkpoint_swap_never_mixes_networks(ros, r2d2_weights, tmp_path):
     import hashlib
 
     from icdc_ros.localization.localize import make_extractor
     from icdc_ros.localization.reference_map import network_id
 
-    a, b = _r2d2_checkpoints(tmp_path, shared_data / "r2d2" / "r2d2_WASF_N16.pt")
+    a, b = _r2d2_checkpoints(tmp_path, r2d2_weights)
     opts = '{"min_size": 200}'  # one pyramid level at 200×100: fast on 2 cores
     t = load_trajectory(BAG)
     mt = t.subset(np.arange(0, 26, 4))  # 7 map images along the first half
@@ -136,11 +139,8 @@ def test_checkpoint_swap_never_mixes_networks(ros, shared_data, tmp_path):
     m, rec = build_reference_map(mt, mt.T_gt, ex_a, network_id("r2d2", a),
                                  MapConfig(extractor="r2d2", ratio=None, min_inliers=8, threshold_px=2.0))
     map_dir = save_map(tmp_path / "r2d2_map", m, rec, bags=[BAG])
-    node = LocalizerNode(parameter_overrides=[
-        Parameter("map_dir", value=str(map_dir)), Parameter("trajectory", value=TRAJ),
-        Parameter("extractor", value="r2d2"), Parameter("weights", value=str(a)),
-        Parameter("extractor_options", value=opts), Parameter("max_keypoints", value=256),
-        Parameter("k", value=3), Parameter("min_inliers", value=8)])
+    node = make_node(map_dir=str(map_dir), trajectory=TRAJ, extractor="r2d2", weights=str(a), extractor_options=opts,
+                     max_keypoints=256, k=3, min_inliers=8)
     assert node.network == network_id("r2d2", a)
     trainer = Node("fake_trainer")
     pub = trainer.create_publisher(String, "/extractor/checkpoint", latched_qos())

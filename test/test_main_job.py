@@ -22,7 +22,7 @@ def _job(repo_root, bags, runs, name, *extra, env=None, timeout=420):
 
 
 @pytest.mark.timeout(480)
-def test_main_job_runs_the_pipeline(synth_split_dir, shared_data, tmp_path, repo_root):
+def test_main_job_runs_the_pipeline(synth_split_dir, r2d2_weights, tmp_path, repo_root):
     runs = tmp_path / "runs"
     exp = tmp_path / "experiment_report.json"
     exp.write_text(json.dumps({"started_utc": "2026-01-01T00:00:00+00:00", "machine": "test machine",
@@ -30,7 +30,7 @@ def test_main_job_runs_the_pipeline(synth_split_dir, shared_data, tmp_path, repo
                                "places": {"P1": ["bags/P1/a"]},
                                "methods": {"silk_icdc": {"unavailable": "cached marker"}}}))
     proc = _job(repo_root, synth_split_dir / "bags", runs, "t", "--r2d2-weights",
-                str(shared_data / "r2d2" / "r2d2_WASF_N16.pt"), "--experiment-report", str(exp))
+                str(r2d2_weights), "--experiment-report", str(exp))
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-5000:]
     run = runs / "t"
     assert (runs / "latest").resolve() == run.resolve()
@@ -59,9 +59,26 @@ def test_main_job_without_weights_says_why(synth_split_dir, tmp_path, repo_root)
     runs = tmp_path / "runs"
     proc = _job(repo_root, synth_split_dir / "bags", runs, "nw", "--experiment-report", str(tmp_path / "none.json"),
                 env={"ICDC_R2D2_WEIGHTS": str(tmp_path / "absent.pt")})
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-5000:]
+    assert proc.returncode == 1, proc.stdout[-3000:] + proc.stderr[-5000:]  # r2d2_default cannot run: a failure
     rep = json.loads((runs / "nw" / "report.json").read_text())
     for m in ("r2d2_default", "r2d2_icdc"):
         assert "absent.pt" in rep["methods"][m]["unavailable"]
+    assert "online" not in rep  # resolved before any stage: no map, NeRF or graph was run
     assert "no cached experiment results" in rep["experiment_missing"]
     assert sorted(b["trajectory"] for b in rep["bags"]) == ["P1_snow", "P1_sunny", "P2_night", "P2_overcast"]
+
+
+@pytest.mark.timeout(300)
+def test_main_job_download_failure_names_url_and_cache(synth_split_dir, tmp_path, repo_root):
+    """No weights anywhere and an unreachable download: exit 1, the report names the URL and the cache."""
+    runs, cache = tmp_path / "runs", tmp_path / "xdg"
+    env = {k: v for k, v in os.environ.items() if k != "ICDC_R2D2_WEIGHTS"}
+    env.update(XDG_CACHE_HOME=str(cache), ICDC_R2D2_WEIGHTS_URL="http://127.0.0.1:9/r2d2_WASF_N16.pt")
+    proc = subprocess.run([sys.executable, str(repo_root / "launch_scripts" / "main_job.py"), "--bags",
+                           str(synth_split_dir / "bags"), "--runs", str(runs), "--name", "dl",
+                           "--experiment-report", str(tmp_path / "none.json")],
+                          capture_output=True, text=True, timeout=240, env=env)
+    assert proc.returncode == 1, proc.stdout[-3000:] + proc.stderr[-5000:]
+    why = json.loads((runs / "dl" / "report.json").read_text())["methods"]["r2d2_default"]["unavailable"]
+    assert "http://127.0.0.1:9/r2d2_WASF_N16.pt" in why and str(cache / "icdc_ros") in why and "ICDC_R2D2_WEIGHTS" in why
+    assert not any((cache / "icdc_ros").glob("*")) if (cache / "icdc_ros").exists() else True

@@ -1,7 +1,7 @@
 """Block NeRFs: blocks, normalisation, field, crossing depth, training/rendering/eval on a tiny block of
 the committed sample bag (seconds of training, loose bounds), provenance, bad input.
 
-The map here is the TEST stand-in built from the bag's ground-truth depth (icdc_ros.nerf.testmap)."""
+The map here is the TEST stand-in built from the bag's ground-truth depth (icdc_ros.evaluation.truth_map)."""
 from __future__ import annotations
 
 import json
@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 import torch
 
+from icdc_ros.evaluation.nerf_depth import depth_metrics
 from icdc_ros.nerf import manifest as mf
 from icdc_ros.nerf.blocks import block_for_position, make_blocks
 from icdc_ros.nerf.config import NerfConfig
-from icdc_ros.nerf.evaluate import depth_metrics
 from icdc_ros.nerf.field import HashGrid
 from icdc_ros.nerf.normalize import fit_transform, share_inside_box
 from icdc_ros.nerf.sampler import OccupancyGrid, composite
@@ -188,7 +188,7 @@ def test_depth_metrics_nan_is_a_miss():
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
-    from icdc_ros.nerf.testmap import write_truth_map
+    from icdc_ros.evaluation.truth_map import write_truth_map
     from icdc_ros.nerf.train import train
 
     root = tmp_path_factory.mktemp("nerf")
@@ -238,7 +238,7 @@ def test_library_calls_leave_the_thread_count(trained, monkeypatch):
     """Training / loading / rendering NeRFs keeps the caller's torch threads (the experiment once ran on one
     thread after its render stage); only the verbs' entry points apply $ICDC_TORCH_THREADS."""
     from icdc_ros.nerf.render import load_renderer
-    from icdc_ros.nerf.train import threads_from_env
+    from icdc_ros.nerf.config import threads_from_env
     from icdc_ros.sfm.frames import load_trajectory
 
     root, _ = trained
@@ -255,7 +255,8 @@ def test_library_calls_leave_the_thread_count(trained, monkeypatch):
 
 
 def test_render_and_eval_cli(trained, tmp_path):
-    from icdc_ros.nerf import evaluate, render
+    from icdc_ros.evaluation import nerf_depth as evaluate
+    from icdc_ros.nerf import render
 
     root, _ = trained
     out = tmp_path / "depth"
@@ -270,7 +271,7 @@ def test_render_and_eval_cli(trained, tmp_path):
     s = rep["summary"]["block_000"]
     assert s["crossing_le20m"]["coverage"] > 0.5 and s["crossing_le20m"]["median_abs_m"] < 10.0
     assert s["psnr"] > 8
-    assert {p.name for p in (tmp_path / "eval").iterdir()} == {"report.json", "report.md", "depth.png"}
+    assert {p.name for p in (tmp_path / "eval").iterdir()} == {"report.json", "report.md", "depth.png", ".icdc_output"}
 
 
 def test_stale_provenance_refused_and_resume_skips(trained):
@@ -365,9 +366,9 @@ def test_every_sampler_trains_and_renders(trained, tmp_path, sampler):
     """Each sampler learns depth from the map in a few steps (loose bound: a tiny block, seconds of
     training), its weights reload through the renderer, and only the proposal sampler stores the
     proposal net (its shape is part of the field hash)."""
+    from icdc_ros.evaluation.truth_map import truth_depths
     from icdc_ros.nerf import train as T
     from icdc_ros.nerf.render import load_renderer
-    from icdc_ros.nerf.testmap import truth_depths
     from icdc_ros.sfm.frames import load_trajectory
 
     root, _ = trained
@@ -389,7 +390,7 @@ def test_every_sampler_trains_and_renders(trained, tmp_path, sampler):
 def test_eval_depth_render_poses(trained, tmp_path):
     """--poses map renders where the training map puts the frames (here the bag's poses), truth at the
     true poses; the report carries the render poses' error against the truth."""
-    from icdc_ros.nerf import evaluate
+    from icdc_ros.evaluation import nerf_depth as evaluate
 
     root, _ = trained
     at_map = evaluate.evaluate(root / "nerf", BAG, tmp_path / "m", max_frames=2, poses="map")

@@ -62,7 +62,7 @@ def test_consistent_pixels_between_two_views_of_a_wall():
 @pytest.fixture(scope="module")
 def stereo_bag(synth_test_dir, tmp_path_factory):
     """The stereo test preset's sunny bag and a truth-pose TEST map of its cam0 frames."""
-    from icdc_ros.nerf.testmap import write_truth_map
+    from icdc_ros.evaluation.truth_map import write_truth_map
 
     bag = synth_test_dir / "bags" / "P1" / "P1_sunny"
     root = tmp_path_factory.mktemp("stereo")
@@ -71,9 +71,9 @@ def stereo_bag(synth_test_dir, tmp_path_factory):
 
 
 def test_cam1_follows_the_maps_cam0_and_stereo_points_are_true(stereo_bag):
+    from icdc_ros.evaluation.truth_map import truth_depths
     from icdc_ros.nerf.inputs import find_model, load_frames, read_map_observations
     from icdc_ros.nerf.stereo import stereo_depth_points
-    from icdc_ros.nerf.testmap import truth_depths
     from icdc_ros.sfm.frames import load_trajectory
 
     bag, root = stereo_bag

@@ -1,6 +1,6 @@
 """Packaging: colcon (ament_python) build gives `ros2 run icdc_ros <node>` executables; pip gives the
-same console scripts; package.xml declares every message package the ROS layer imports; one
-parameter YAML per node."""
+same console scripts and the launch files; package.xml declares every ROS package the code imports;
+one parameter YAML per node, applying in any namespace."""
 from __future__ import annotations
 
 import ast
@@ -33,20 +33,52 @@ def test_every_node_module_has_main_and_config():
         src = (REPO / "icdc_ros" / "nodes" / f"{node}.py").read_text()
         assert re.search(r"^def main\(", src, re.M), f"{node}.py has no main()"
         cfg = yaml.safe_load((REPO / "config" / f"{node}.yaml").read_text())
-        assert list(cfg) == [node] and "ros__parameters" in cfg[node], f"config/{node}.yaml layout"
+        assert list(cfg) == ["/**"] and "ros__parameters" in cfg["/**"], f"config/{node}.yaml: /** (any namespace)"
+
+
+# ROS packages that only the launch files import: part of a ROS install, never on PyPI
+LAUNCH_PACKAGES = {"launch", "launch_ros"}
+
+
+def imported_roots(paths) -> set[str]:
+    """Top-level module names that the Python files ``paths`` import (absolute imports only)."""
+    roots: set[str] = set()
+    for path in paths:
+        for node in ast.walk(ast.parse(Path(path).read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                roots |= {a.name.split(".")[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                roots.add(node.module.split(".")[0])
+    return roots
+
+
+def ros_packages(roots: set[str]) -> set[str]:
+    """The ROS packages among ``roots``: modules that a ``ros-*`` wheel provides (this environment) or
+    that the ament index lists (a ROS install), plus the launch packages; never this package itself."""
+    from importlib.metadata import packages_distributions
+
+    dists = packages_distributions()
+    try:
+        from ament_index_python.packages import get_packages_with_prefixes
+
+        indexed = set(get_packages_with_prefixes())
+    except (ImportError, OSError):  # no ament_index_python, or no AMENT_PREFIX_PATH (not a sourced ROS install)
+        indexed = set()
+    found = {r for r in roots if r in indexed or any(d.lower().startswith("ros-") for d in dists.get(r, []))}
+    return (found | (roots & LAUNCH_PACKAGES)) - {"icdc_ros"}
 
 
 def test_package_xml_declares_every_ros_dependency():
     root = ET.parse(REPO / "package.xml").getroot()
     assert root.attrib["format"] == "3"
     assert root.find("export/build_type").text == "ament_python"
-    deps = {e.text for e in root.findall("exec_depend")}
-    used = set()
-    for path in list((REPO / "icdc_ros" / "ros").glob("*.py")) + list((REPO / "icdc_ros" / "nodes").glob("*.py")):
-        used |= set(re.findall(r"^\s*(?:from|import) (\w+_msgs|builtin_interfaces|rclpy)\b", path.read_text(), re.M))
-    assert "rclpy" in used
+    deps = {e.text.strip() for tag in ("depend", "exec_depend") for e in root.findall(tag)}
+    code = imported_roots((REPO / "icdc_ros").rglob("*.py"))
+    used = ros_packages(code) | ros_packages(imported_roots((REPO / "launch").glob("*.py")))
+    # the rule itself: the ROS layer's packages are found, Python libraries with ROS-like names are not
+    assert {"rclpy", "rcl_interfaces", "sensor_msgs", "launch_ros"} <= used and not used & {"rosbags", "mcap_ros2"}
     missing = used - deps
-    assert not missing, f"package.xml lacks exec_depend for {sorted(missing)}"
+    assert not missing, f"package.xml lacks <exec_depend> for {sorted(missing)}"
 
 
 def test_core_never_imports_rclpy():
@@ -69,7 +101,7 @@ def test_colcon_build_installs_ros2_run_executables(tmp_path):
     # Build from a copy of the package sources, so the build never touches the checkout.
     src = tmp_path / "src" / "icdc_ros"
     src.mkdir(parents=True)
-    for item in ["package.xml", "setup.py", "setup.cfg", "resource", "icdc_ros", "config", "launch_scripts"]:
+    for item in ["package.xml", "setup.py", "setup.cfg", "resource", "icdc_ros", "config", "launch", "launch_scripts"]:
         subprocess.run(["cp", "-r", str(REPO / item), str(src / item)], check=True)
     proc = subprocess.run(
         [str(colcon), "--log-base", str(tmp_path / "log"), "build", "--base-paths", str(tmp_path / "src"),
@@ -83,6 +115,8 @@ def test_colcon_build_installs_ros2_run_executables(tmp_path):
         exe = prefix / "lib" / "icdc_ros" / node
         assert exe.is_file() and os.access(exe, os.X_OK), f"lib/icdc_ros/{node} missing"
         assert (prefix / "share" / "icdc_ros" / "config" / f"{node}.yaml").is_file()
+    launch = sorted(p.name for p in (REPO / "launch").glob("*.launch.py"))
+    assert launch and sorted(p.name for p in (prefix / "share" / "icdc_ros" / "launch").glob("*.launch.py")) == launch
     # `ros2 run` resolves lib/<pkg>/<exe> through the ament index: emulate that lookup and run it.
     site = next((prefix / "lib").glob("python3*/site-packages"))
     run_env = dict(env, AMENT_PREFIX_PATH=str(prefix), PYTHONPATH=f"{site}{os.pathsep}{env.get('PYTHONPATH', '')}")

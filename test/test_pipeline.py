@@ -1,22 +1,24 @@
-"""The online graph (launch_scripts/pipeline.py) on the synthetic test preset: player → renderer →
-generator → trainer, with the localizer following the trainer's checkpoints, all in one executor.
-Tiny NeRF (seconds of training on a truth-derived TEST map), 2 R2D2 steps from the official weights."""
+"""The online graph (icdc_ros.pipeline with the nodes of icdc_ros.nodes.online_graph) on the synthetic
+test preset: player → renderer → generator → trainer, with the localizer following the trainer's
+checkpoints, all in one executor. Tiny NeRF (seconds of training on a truth-derived TEST map), 2 R2D2
+steps from the official weights."""
 from __future__ import annotations
 
 import json
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from icdc_ros.data.player import find_bags
+from icdc_ros.pipeline import OnlineConfig
 from icdc_ros.utils import InputError
 
 pytest.importorskip("rclpy")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from launch_scripts.pipeline import OnlineConfig, run_online_graph  # noqa: E402
+from icdc_ros.nodes.online_graph import run_online_graph  # noqa: E402
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -25,8 +27,8 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 def setup(synth_test_dir, tmp_path_factory) -> dict:
     """Bags of the test preset, a tiny NeRF of both trajectories and the truth-derived map's poses.txt."""
     from icdc_ros.data import bagio
+    from icdc_ros.evaluation.truth_map import write_truth_map
     from icdc_ros.nerf.config import NerfConfig
-    from icdc_ros.nerf.testmap import write_truth_map
     from icdc_ros.nerf.train import train
 
     bags, _ = find_bags([synth_test_dir / "bags"])
@@ -48,12 +50,12 @@ def _cfg(**kw) -> OnlineConfig:
 
 
 @pytest.mark.timeout(240, method="thread")
-def test_online_graph_trains_and_localizes_with_both_networks(setup, shared_data, tmp_path):
+def test_online_graph_trains_and_localizes_with_both_networks(setup, r2d2_weights, tmp_path):
     import torch
 
     from icdc_ros.features.r2d2 import load_r2d2
 
-    weights = shared_data / "r2d2" / "r2d2_WASF_N16.pt"
+    weights = r2d2_weights
     b = setup["bags"]
     out = tmp_path / "online"
     res = run_online_graph([b["P1_sunny"], b["P1_snow"]], b["P1_snow"], [b["P1_sunny"]],
@@ -115,3 +117,92 @@ def test_cli_help(repo_root):
     proc = subprocess.run([sys.executable, str(repo_root / "launch_scripts" / "pipeline.py"), "--help"],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0 and "--train-steps" in proc.stdout and "--r2d2-options" in proc.stdout
+
+
+def test_pipeline_package_imports_no_ros():
+    """The graph's library (configuration, state machine, metrics, reports, main job) loads without ROS."""
+    code = ("import sys, icdc_ros.pipeline, icdc_ros.pipeline.coordinator, icdc_ros.pipeline.metrics, "
+            "icdc_ros.pipeline.report, icdc_ros.pipeline.main_job; "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] == 'rclpy' or m.startswith(('icdc_ros.ros', "
+            "'icdc_ros.nodes'))))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "[]"
+
+
+class _Done:
+    def done(self) -> bool:
+        return True
+
+
+class _Executor:
+    def __init__(self):
+        self.added, self.removed = [], []
+
+    def add_node(self, n):
+        self.added.append(n)
+
+    def remove_node(self, n):
+        self.removed.append(n)
+
+
+class _TimerNode:
+    def create_timer(self, period_s, callback):
+        self.period_s, self.tick = period_s, callback
+
+
+class _Trainer:
+    """Stands in for ExtractorTrainerNode: one pair, a step counter, checkpoints announced on request."""
+
+    def __init__(self):
+        self.trainer = SimpleNamespace(step=0, pool=[0], val_indices=[])
+        self.announced, self.val_loss, self.p, self.paused = [], 0.5, {"min_pairs": 1}, True
+        self.errors = []
+
+    def checkpoint(self):
+        self.announced.append({"step": self.trainer.step, "sha256": "f" * 64})
+        self.paused = True
+
+
+def test_coordinator_runs_its_states_through_duck_typed_parts():
+    """stream → train → (checkpoint) swap → round → done with stand-ins for the nodes (no ROS)."""
+    from icdc_ros.pipeline.coordinator import Coordinator
+
+    node, ex, trainers, query_players = _TimerNode(), _Executor(), [], []
+    player = SimpleNamespace(done=_Done(), player=SimpleNamespace(poses_missing=0), sent=4)
+    gen = SimpleNamespace(frames_in=2, flushed=False, gen=SimpleNamespace(pairs=3))
+    gen.flush = lambda: setattr(gen, "flushed", True)
+    loc = SimpleNamespace(network="r2d2@official", results=[], busy=False, checkpoints=[])
+    rec = SimpleNamespace(frames=2)
+
+    def make_query_player(k):
+        query_players.append(SimpleNamespace(done=_Done(), k=k))
+        return query_players[-1]
+
+    def make_trainer():
+        trainers.append(_Trainer())
+        return trainers[-1]
+
+    coord = Coordinator(node, ex, make_query_player, make_trainer, player, [SimpleNamespace(rendered=2)], gen, loc,
+                        rec, 0, OnlineConfig(train_steps=1, checkpoint_every_steps=1))
+    assert coord.state == "stream" and ex.added == query_players[:1] and node.period_s > 0
+    node.tick()  # the player is done, every frame rendered and generated, round 0 (no query frames) over
+    assert coord.state == "train" and gen.flushed and ex.added[-1] is trainers[0] and ex.removed == query_players[:1]
+    node.tick()
+    assert coord.state == "train" and not trainers[0].announced  # no step yet
+    trainers[0].trainer.step = 1
+    node.tick()  # train_steps reached: the final checkpoint is asked for
+    assert trainers[0].announced[-1]["step"] == 1 and coord.state == "train"
+    node.tick()
+    assert coord.state == "swap" and coord.target["step"] == 1
+    node.tick()
+    assert coord.state == "swap"  # the localizer still runs the official network
+    loc.network = "r2d2@" + "f" * 16
+    node.tick()
+    assert coord.state == "round" and len(query_players) == 2 and coord.rounds[-1]["step"] == 1
+    node.tick()
+    assert coord.done and coord.reason == "trained train_steps and localized with the final checkpoint"
+    assert [e["event"] for e in coord.events] == [
+        "query round start", "player done", "query round done", "stream done", "trainer start", "checkpoint",
+        "localizer switched", "query round start", "query round done", "done"]
+    assert [r["network"] for r in coord.rounds] == ["r2d2@official", "r2d2@" + "f" * 16]

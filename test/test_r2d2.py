@@ -22,8 +22,8 @@ def _image(shared_data, key):
 
 
 @pytest.fixture(scope="module")
-def official(shared_data):
-    return R2D2Extractor(shared_data / "r2d2/r2d2_WASF_N16.pt", max_keypoints=5000, device="cpu")
+def official(r2d2_weights):
+    return R2D2Extractor(r2d2_weights, max_keypoints=5000, device="cpu")
 
 
 def _official_ckpt(net: R2D2Net, path, net_string="Quad_L2Net_ConfCFS()"):

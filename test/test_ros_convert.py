@@ -15,7 +15,7 @@ from sensor_msgs.msg import CameraInfo, Image  # noqa: E402
 
 from icdc_ros.ros import convert  # noqa: E402
 from icdc_ros.ros.qos import qos_for  # noqa: E402
-from icdc_ros.ros.sync import TimeSynchronizer  # noqa: E402
+from icdc_ros.data.sync import TimeSynchronizer  # noqa: E402
 from icdc_ros.ros.types import msg_class, msgtype_of  # noqa: E402
 
 STAMP = 1_700_000_123_456_789_012

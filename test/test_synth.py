@@ -272,18 +272,38 @@ def test_sample_stereo_drives_the_samples_p1():
         assert np.array_equal(a.gnss_idx, b.gnss_idx)
 
 
-def test_cli_synth_makes_bags(tmp_path):
+def test_cli_synth_makes_bags(tmp_path, synth_test_dir):
+    """`icdc synth --compressed png` (same preset and seed as the raw ``synth_test_dir``): the same
+    recordings, bags whose camera images are CompressedImage and read back through bagio exactly
+    as the raw bags (every message, byte for byte)."""
     pytest.importorskip("icdc_ros.data.importer")
     from icdc_ros.cli import main
-    from icdc_ros.data.bagio import bag_trajectory, domain_labels
-    assert main(["synth", "--out", str(tmp_path / "s"), "--preset", "test"]) == 0
+    from icdc_ros.data import bagio
+    from icdc_ros.data.bagio import bag_metadata, bag_trajectory, domain_labels
+    assert main(["synth", "--out", str(tmp_path / "s"), "--preset", "test", "--compressed", "png"]) == 0
     bags = sorted((tmp_path / "s" / "bags").glob("*/*"))
     assert [b.name for b in bags] == ["P1_snow", "P1_sunny"]
     for b in bags:
         assert (b / "metadata.yaml").is_file()
         assert bag_trajectory(b) == b.name and domain_labels(b)["place"] == "P1"
+        assert bag_metadata(b)["icdc.image_format"] == "png"
+        stored = bagio.bag_topics(b, decompress=False)
+        for ns in ("camera", "camera1"):
+            assert stored[f"/{b.name}/{ns}/image_raw/compressed"] == bagio.COMPRESSED_IMAGE
+            assert f"/{b.name}/{ns}/image_raw" not in stored
+        assert stored[f"/{b.name}/ground_truth/depth"] == bagio.IMAGE  # truth depth stays raw 32FC1
+        raw = synth_test_dir / "bags" / "P1" / b.name
+        assert "icdc.image_format" not in bag_metadata(raw)
+        assert bagio.bag_topics(b) == bagio.bag_topics(raw)
+        got = [(m.topic, m.msgtype, m.stamp_ns, m.data) for m in bagio.iter_bag(b)]
+        want = [(m.topic, m.msgtype, m.stamp_ns, m.data) for m in bagio.iter_bag(raw)]
+        assert len(got) == len(want) > 0 and got == want
     assert domain_labels(bags[0])["extra_objects"] == ["barrier"]
+    # the codec changes the bags only: same random draws, same recordings
+    assert _tree_digest(tmp_path / "s" / "recordings") == _tree_digest(synth_test_dir / "recordings")
     assert main(["synth", "--out", str(tmp_path / "s"), "--preset", "test"]) == 2  # exists: refused
+    assert main(["synth", "--out", str(tmp_path / "t"), "--preset", "test", "--no-bags", "--compressed", "png"]) == 2
+    assert not (tmp_path / "t").exists()
 
 
 @pytest.mark.parametrize("shape, wrap", [((367, 523), False), ((50, 50), True), ((2003, 1501), False)])

@@ -160,23 +160,23 @@ def test_bad_input_is_counted_not_fatal(homography, tmp_path):
     assert res["counters"]["pairs_unreadable_or_empty"] == tr.dataset.skipped["missing_file"] + tr.dataset.skipped["empty_pair"]
 
 
-def test_init_of_another_architecture_is_refused(homography, tmp_path, shared_data):
+def test_init_of_another_architecture_is_refused(homography, tmp_path, r2d2_weights):
     silk_ckpt = tmp_path / "silk" / "latest.pt"
     train(TrainConfig(steps=1, **TINY_SILK), [homography], silk_ckpt.parent)
     with pytest.raises(InputError, match="silk checkpoint"):
         Trainer(TrainConfig(extractor="r2d2", init=str(silk_ckpt)), tmp_path / "x", CorrespondenceDataset([homography]))
     with pytest.raises(InputError, match="not a silk network"):
-        Trainer(TrainConfig(extractor="silk", init=str(shared_data / "r2d2" / "r2d2_WASF_N16.pt")), tmp_path / "y",
+        Trainer(TrainConfig(extractor="silk", init=str(r2d2_weights)), tmp_path / "y",
                 CorrespondenceDataset([homography]))
 
 
-def test_r2d2_fine_tunes_from_official_weights(oracle, tmp_path, shared_data):
+def test_r2d2_fine_tunes_from_official_weights(oracle, tmp_path, r2d2_weights):
     """The paper's setting (default init, adapted loss, intra + cross oracle pairs), 2 short steps; the
     checkpoint is an R2D2 checkpoint that ``load_r2d2`` (icdc extract, benchmarks) reads."""
     res = train(TrainConfig(extractor="r2d2", steps=2, crop=48, batch=2, held_out_fraction=0.2), [oracle], tmp_path / "r")
     assert res["counters"]["steps_trained"] == 2 and np.isfinite(res["final_val"])
     net = load_r2d2(tmp_path / "r" / "latest.pt", "cpu")
-    official = load_r2d2(shared_data / "r2d2" / "r2d2_WASF_N16.pt", "cpu")
+    official = load_r2d2(r2d2_weights, "cpu")
     diffs = [(a - b).abs().max().item() for a, b in zip(net.parameters(), official.parameters())]
     assert max(diffs) > 0 and max(diffs) < 0.05  # fine-tuned, not re-initialised
 

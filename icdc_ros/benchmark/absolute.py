@@ -46,7 +46,7 @@ def main(bags: list[Path], poses: str, out: Path, extractor: str = DEFAULT_EXTRA
          extractor_options: dict | str | None = None,
          ex: Extractor | None = None) -> dict:
     out = Path(out)
-    check_output_path(out, overwrite)
+    check_output_path(out, overwrite, "benchmark")
     if retrieval not in RETRIEVALS:
         raise InputError(f"--retrieval must be one of {RETRIEVALS}, not {retrieval!r}")
     cfg = cfg or PoseConfig()
@@ -117,7 +117,7 @@ def main(bags: list[Path], poses: str, out: Path, extractor: str = DEFAULT_EXTRA
                "failed_not_localized": agg, "hloc_way": agg_hloc, "retrieval_recall": recalls,
                "maps": {r: {k_: v for k_, v in d.items() if k_ != "results"} for r, d in maps.items()},
                "skipped_bags": skipped, "queries": per_query}
-    with atomic_path(out) as tmp:
+    with atomic_path(out, "benchmark") as tmp:
         tmp.mkdir()
         atomic_write_text(tmp / "results.json", json.dumps(results, indent=1, default=float) + "\n")
         atomic_write_text(tmp / "tables.md", absolute_tables_markdown(agg, method, " (failed = not localized)") + "\n"

@@ -91,7 +91,7 @@ def main(pairs: Path, images: Path, out: Path, extractor: str = DEFAULT_EXTRACTO
          resize: list[int] | None = None, max_keypoints: int = 2048, estimator: str = "poselib",
          threshold_px: float = 1.0, ratio: float | None = None, seed: int = 0, overwrite: bool = False) -> dict:
     out = Path(out)
-    check_output_path(out, overwrite)
+    check_output_path(out, overwrite, "benchmark")
     entries, bad = parse_pairs_file(pairs)
     ex = build_extractor(extractor, weights, max_keypoints=max_keypoints)
     gray = extractor == "sift"
@@ -123,7 +123,7 @@ def main(pairs: Path, images: Path, out: Path, extractor: str = DEFAULT_EXTRACTO
                       "threshold_px": threshold_px, "ratio": ratio, "seed": seed},
            "auc": auc, "median_error_deg": float(np.median(errs)) if errs else float("nan"),
            "num_pairs": len(results), "failed": sum(not r["ok"] for r in results), "pairs": results}
-    with atomic_path(out) as tmp:
+    with atomic_path(out, "benchmark") as tmp:
         tmp.mkdir()
         atomic_write_text(tmp / "results.json", json.dumps(res, indent=1) + "\n")
         atomic_write_text(tmp / "results.md", "| AUC@5 | AUC@10 | AUC@20 | median ° | pairs | failed |\n|---|---|---|---|---|---|\n"

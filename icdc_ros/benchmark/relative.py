@@ -99,7 +99,7 @@ def main(bags: list[Path], poses: str, out: Path, extractor: str = DEFAULT_EXTRA
          max_angle_deg: float = 45.0, overwrite: bool = False, extractor_options: dict | str | None = None,
          ex: Extractor | None = None, workers: int = 0) -> dict:
     out = Path(out)
-    check_output_path(out, overwrite)
+    check_output_path(out, overwrite, "benchmark")
     if estimator not in ESTIMATORS:
         raise InputError(f"unknown --estimator {estimator!r}; known: {', '.join(ESTIMATORS)}")
     trajs, skipped = load_benchmark_trajectories(bags, poses)
@@ -129,7 +129,7 @@ def main(bags: list[Path], poses: str, out: Path, extractor: str = DEFAULT_EXTRA
                           ratio, ((ta.camera.width, ta.camera.height), (tb.camera.width, tb.camera.height)))
         return {"reference": ref, "query": query, "name0": a, "name1": b, **r}
 
-    # poselib and the matcher's BLAS release the GIL: pairs run on ``workers`` threads (1.7× on 2 cores),
+    # poselib and the matcher's BLAS release the GIL: pairs run on ``workers`` threads,
     # each with the seed it had in the serial order, so the results do not depend on the thread count
     with ThreadPoolExecutor(max(1, workers or (os.cpu_count() or 1))) as pool:
         per_pair = list(tqdm(pool.map(run, jobs), total=len(jobs), desc="pairs", unit="pair", leave=False))
@@ -144,7 +144,7 @@ def main(bags: list[Path], poses: str, out: Path, extractor: str = DEFAULT_EXTRA
                                             "ref_spacing_m": ref_spacing_m, "query_spacing_m": query_spacing_m,
                                             "max_distance_m": max_distance_m, "max_angle_deg": max_angle_deg},
                **agg, "empty_trajectory_pairs": empty, "skipped_bags": skipped, "pairs": per_pair}
-    with atomic_path(out) as tmp:
+    with atomic_path(out, "benchmark") as tmp:
         tmp.mkdir()
         atomic_write_text(tmp / "results.json", json.dumps(results, indent=1) + "\n")
         atomic_write_text(tmp / "tables.md", tables_markdown(agg, method))

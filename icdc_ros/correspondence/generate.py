@@ -27,8 +27,8 @@ from icdc_ros.correspondence.dataset import write_frame, write_pair
 from icdc_ros.correspondence.dense import ALPHA_PX, BETA_M
 from icdc_ros.correspondence.sources import SOURCES, Frame, HomographySource, PairResult, PairSource, make_source
 from icdc_ros.data import bagio
+from icdc_ros.data.sync import TimeSynchronizer
 from icdc_ros.geometry.training_stream import StreamFrame, TrainingRule, TrainingStream
-from icdc_ros.ros.sync import TimeSynchronizer
 from icdc_ros.utils import InputError, atomic_path, atomic_write_text, check_output_path, logger
 
 
@@ -149,7 +149,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--beta-m", type=float, default=BETA_M, help="depth-consistency threshold (m)")
     parser.add_argument("--edge-ratio", type=float, default=0.0,
                         help="nerf/depth sources: drop depth pixels whose 3x3 max/min depth exceeds this "
-                             "(0, the default: keep all; 1.2 measured on full-resolution NeRF depth)")
+                             "(0, the default: keep all; 1.2 suits full-resolution NeRF depth)")
     parser.add_argument("--pose-topic", default=None,
                         help="pose topic suffix (default: ground_truth/pose for --source truth, else camera/pose)")
     parser.add_argument("--ref-spacing-m", type=float, default=TrainingRule.ref_spacing_m)
@@ -165,11 +165,11 @@ def generate_dataset(bags: list[Path], source_spec: str, out: Path, alpha_px: fl
     from tqdm import tqdm
 
     out = Path(out)
-    check_output_path(out, overwrite)
+    check_output_path(out, overwrite, "correspondences")
     source = make_source(source_spec, alpha_px, beta_m, edge_ratio)
     truth = source_spec == "truth"
     pose_topic = pose_topic or ("ground_truth/pose" if truth else "camera/pose")
-    with atomic_path(out) as tmp:
+    with atomic_path(out, "correspondences") as tmp:
         tmp.mkdir(parents=True)
         gen = CorrespondenceGenerator(tmp, source, rule or TrainingRule())
         with tqdm(desc=f"correspondences ({source.name})", unit="frame") as bar:

@@ -1,4 +1,4 @@
-"""Pictures of a pair (issue 6): correspondences coloured by loop error, and the paper's check —
+"""Pictures of a pair: correspondences coloured by loop error, and the paper's check —
 J warped into I through the correspondences, beside I."""
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Correspondence sources, pluggable (issue 6 "Depth sources"): every source the paper compares feeds
+"""Correspondence sources, pluggable: every source the paper compares feeds
 the same dataset writer and training code.
 
 A source turns a pair of frames into matches (:meth:`PairSource.correspond` → :class:`PairResult`):
@@ -21,11 +21,10 @@ mapped with ``x_img = (x + 0.5)·s − 0.5``.
 
 Optionally (``edge_ratio``, off by default; beyond the paper's two tests) rendered depth first loses its
 depth edges (:func:`drop_depth_edges`): at an occlusion boundary a NeRF's depth mixes foreground and
-background, and one NeRF agrees with itself there, so both tests pass such pixels in intra-domain pairs. On
-the dense-supervision NeRF of ``bench/RESULTS_correspondences.md`` (full-resolution depth) ``EDGE_RATIO``
-= 1.2 takes precision from 93.2 % to 95.5 % within 2 px at 0.60× the oracle's density (was 0.67×); on the
-main job's quarter-scale renders of the sample's NeRFs it kept 1.4 % of the pixels instead of 7.2 % and the
-trained network got worse, hence off by default.
+background, and one NeRF agrees with itself there, so both tests pass such pixels in intra-domain pairs.
+On full-resolution NeRF depth ``EDGE_RATIO`` raises the precision for some density; on quarter-scale
+renders it removes most pixels and the trained network gets worse (``bench/RESULTS_correspondences.md``),
+hence off by default.
 """
 from __future__ import annotations
 
@@ -43,7 +42,7 @@ from icdc_ros.geometry.poses import invert
 from icdc_ros.utils import InputError, logger
 
 SOURCES = ("nerf:DIR", "depth:DIR", "sparse:MAP_DIR", "truth", "homography")
-EDGE_RATIO = 1.2   # the measured edge_ratio: drop a pixel when its 3×3 neighbourhood's max / min depth exceeds it
+EDGE_RATIO = 1.2   # the tuned edge_ratio: drop a pixel when its 3×3 neighbourhood's max / min depth exceeds it
 
 
 def drop_depth_edges(depth: np.ndarray, ratio: float | None) -> np.ndarray:

@@ -10,6 +10,11 @@ Topics (DESIGN §4, full names, log time = header stamp), for trajectory ``<traj
   ``ground_truth/depth`` (32FC1 z-depth, NaN invalid, frame ``<traj>_cam0``);
 * ``/<traj>/domain``: std_msgs/String JSON of the domain labels, latched, at the first stamp.
 
+With ``compressed`` ('png' or 'jpeg'; ``--compressed``) the camera images go to
+``<image topic>/compressed`` as sensor_msgs/CompressedImage instead (image_transport's naming and
+``format`` field; bagio reads them back as raw images); truth depth stays a 32FC1 Image. The bag
+metadata then names the codec in ``icdc.image_format``.
+
 Bag metadata ``custom_data``: ``icdc.trajectory``, ``icdc.domain`` (JSON), ``icdc.source`` (the
 recording path), ``icdc.frame_count``, ``icdc.anchor_count`` and ``icdc.anchor_stamps`` — the JSON
 list of the stamps (ns) whose ``camera/pose`` is a GNSS anchor; every other pose was placed from
@@ -32,6 +37,7 @@ import numpy as np
 from tqdm import tqdm
 
 from icdc_ros.data import bagio
+from icdc_ros.data.compressed import DEFAULT_JPEG_QUALITY, FORMATS as COMPRESSED_FORMATS, add_compressed_argument
 from icdc_ros.data.fourseasons import Recording, read_recording
 from icdc_ros.utils import InputError, check_output_path, logger
 
@@ -85,7 +91,8 @@ def _prefetch(fn: Callable[[int], T], n: int, depth: int = 8, workers: int = 2) 
             yield pending.popleft().result()
 
 
-def _write_frames(w: bagio.BagWriter, rec: Recording, traj: str) -> None:
+def _write_frames(w: bagio.BagWriter, rec: Recording, traj: str, compressed: str | None = None,
+                  jpeg_quality: int = DEFAULT_JPEG_QUALITY) -> None:
     cams = ["cam0"] + (["cam1"] if rec.stereo else [])
     calib = rec.calibration
     cam_model = {"cam0": calib.cam0, "cam1": calib.cam1}
@@ -94,6 +101,10 @@ def _write_frames(w: bagio.BagWriter, rec: Recording, traj: str) -> None:
     def load(i: int) -> tuple[dict, np.ndarray | None]:
         imgs = {cam: read_image(rec.image_paths[cam][i], (cam_model[cam].width, cam_model[cam].height))
                 for cam in cams if rec.image_paths[cam][i] is not None}
+        if compressed:  # encode here, in the prefetch threads (OpenCV releases the GIL)
+            stamp = int(rec.stamps_ns[i])
+            imgs = {cam: bagio.compressed_image_msg(img, stamp, bagio.frame_id(traj, cam), compressed, jpeg_quality)
+                    for cam, img in imgs.items()}
         depth = None
         if gt is not None and gt.depth_paths is not None:
             depth = _read_depth(gt.depth_paths[i], (calib.cam0.width, calib.cam0.height))
@@ -108,7 +119,11 @@ def _write_frames(w: bagio.BagWriter, rec: Recording, traj: str) -> None:
         imgs, depth = next(frames)
         for cam, img in imgs.items():
             ns, fid, model = bagio.cam_ns(cam), bagio.frame_id(traj, cam), cam_model[cam]
-            w.write(bagio.topic(traj, f"{ns}/image_raw"), bagio.IMAGE, stamp, bagio.image_msg(img, stamp, fid))
+            if compressed:
+                w.write(bagio.topic(traj, f"{ns}/image_raw") + bagio.COMPRESSED_SUFFIX, bagio.COMPRESSED_IMAGE,
+                        stamp, img)
+            else:
+                w.write(bagio.topic(traj, f"{ns}/image_raw"), bagio.IMAGE, stamp, bagio.image_msg(img, stamp, fid))
             w.write(bagio.topic(traj, f"{ns}/camera_info"), bagio.CAMERA_INFO, stamp,
                     bagio.camera_info_msg(model, stamp, fid, baseline_m=baseline[cam]))
             w.write(bagio.topic(traj, f"{ns}/pose"), bagio.POSE_STAMPED, stamp, bagio.pose_msg(poses[cam][i], stamp))
@@ -130,17 +145,21 @@ def _read_depth(path: Path, expect_wh: tuple[int, int]) -> np.ndarray:
 
 
 def import_recording(recording_dir: Path, calibration_dir: Path, out_bag: Path, name: str | None = None,
-                     overwrite: bool = False, domain: dict | None = None) -> Path:
+                     overwrite: bool = False, domain: dict | None = None, compressed: str | None = None,
+                     jpeg_quality: int = DEFAULT_JPEG_QUALITY) -> Path:
     """Import one recording into the bag directory ``out_bag``; returns it.
 
     ``domain`` updates the labels (``domain.json`` for synthetic recordings, else derived from the
     folder name). The whole recording is read and checked before anything is written; the bag is
     written to a hidden staging folder and renamed into place only on success, so on any failure
-    ``out_bag`` is untouched (absent, or the old bag when ``overwrite``).
+    ``out_bag`` is untouched (absent, or the old bag when ``overwrite``). ``compressed`` ('png' or
+    'jpeg') writes the camera images as CompressedImage on ``<image topic>/compressed``.
     """
     recording_dir, out_bag = Path(recording_dir), Path(out_bag)
+    if compressed is not None and compressed not in COMPRESSED_FORMATS:
+        raise InputError(f"--compressed must be one of {COMPRESSED_FORMATS}, got {compressed!r}")
     traj = trajectory_name(recording_dir, name)
-    check_output_path(out_bag, overwrite)
+    check_output_path(out_bag, overwrite, "import-4seasons")
     if out_bag.exists() and not (out_bag / "metadata.yaml").is_file():
         raise InputError(f"--overwrite refuses to replace {out_bag}: it is not a bag directory")
     rec = read_recording(recording_dir, calibration_dir)
@@ -155,8 +174,10 @@ def import_recording(recording_dir: Path, calibration_dir: Path, out_bag: Path, 
         "icdc.anchor_count": str(len(anchors)),
         "icdc.anchor_stamps": json.dumps(anchors),
     }
+    if compressed:
+        metadata["icdc.image_format"] = compressed
     with bagio.BagWriter(out_bag, metadata) as w:
-        _write_frames(w, rec, traj)
+        _write_frames(w, rec, traj, compressed, jpeg_quality)
     logger.info("wrote %s: %d frames (%d anchors, stereo=%s, truth=%s)", out_bag, len(rec), len(anchors),
                 rec.stereo, rec.ground_truth is not None)
     return out_bag
@@ -171,6 +192,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--name", default=None, help="trajectory name (ROS name token); default from the folder name")
     parser.add_argument("--domain", default=None, help='extra domain labels as JSON, e.g. \'{"season": "autumn"}\'')
     parser.add_argument("--overwrite", action="store_true", help="replace an existing output bag")
+    add_compressed_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -182,5 +204,6 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(f"--domain is not valid JSON: {exc}") from exc
         if not isinstance(domain, dict):
             raise InputError("--domain must be a JSON object")
-    import_recording(args.recording_dir, args.calibration, args.out, args.name, args.overwrite, domain)
+    import_recording(args.recording_dir, args.calibration, args.out, args.name, args.overwrite, domain,
+                     args.compressed, args.jpeg_quality)
     return 0

@@ -11,7 +11,11 @@ Timeline (DESIGN §4):
 - ``align='start'``: every bag's first stamp is aligned to the first bag's; messages are merged by
   replay time; /clock = first bag's start + replay time. Headers keep their original stamps.
 - ``start_offset_s`` skips the first seconds of the timeline (latched topics such as ``domain``
-  are still published, at once); ``loop`` repeats the timeline from the offset.
+  are still published, at once); ``loop`` repeats the timeline from the offset (``max_loops`` passes,
+  0 = until stopped). With ``shift_stamps``, pass k publishes every header stamp, bag stamp and /clock
+  ``k × (duration + LOOP_GAP_NS)`` later (the header is rewritten in the CDR bytes; messages without a
+  header, such as ``domain``, stay as they are), so that downstream nodes see new frames on each pass
+  and a pass's first frame never shares a stamp with the previous pass's last one.
 - ``PlayItem.play_ns`` is the paced time since the replay started (offset and loops applied);
   ``Pacer`` maps it to wall time with the rate factor (rate ≤ 0: as fast as possible).
 
@@ -23,13 +27,20 @@ With ``poses_file`` (DESIGN §5 poses.txt, T_w_c, quaternion x y z w), ``/<traj>
 missing from the file gets no pose message (counted in ``Player.poses_missing``) so refined and
 unrefined poses never mix.
 
+Compressed camera images (sensor_msgs/CompressedImage on ``<image topic>/compressed``) replay as
+they are stored, or with ``decompress`` decoded to sensor_msgs/Image on the image topic itself
+(``bagio.iter_bag``'s rule; a record that does not decode is reported and skipped). A filter entry
+that selects an image topic also selects its compressed twin.
+
 A bag that is missing, not a bag, truncated or damaged is reported (``Player.errors`` + log) and
 skipped; playing continues with the next bag.
 """
 from __future__ import annotations
 
 import heapq
+import struct
 import time
+from functools import lru_cache
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
@@ -40,6 +51,27 @@ from icdc_ros.utils import InputError, logger
 
 ALIGN_MODES = ("sequential", "start")
 POSE_TOPICS = {"camera/pose": "cam0", "camera1/pose": "cam1"}
+LOOP_GAP_NS = 1_000_000_000  # extra stamp shift per pass with shift_stamps (a visible gap between passes)
+MAX_ERRORS = 100  # error texts kept (the first); later ones are counted in Player.errors_dropped
+
+
+@lru_cache(maxsize=None)
+def has_header(msgtype: str) -> bool:
+    """Whether ``msgtype``'s first field is a std_msgs/Header (its stamp then opens the CDR body)."""
+    try:
+        fields = bagio.TYPESTORE.fielddefs[msgtype][1]
+    except KeyError:
+        return False
+    return bool(fields) and fields[0][0] == "header" and fields[0][1][1] == "std_msgs/msg/Header"
+
+
+def shift_header_stamp(data: bytes, delta_ns: int) -> bytes:
+    """CDR bytes of a message whose first field is a std_msgs/Header, with the header stamp
+    ``delta_ns`` later (the sec/nanosec pair right after the 4-byte encapsulation header)."""
+    order = "<" if data[1] & 1 else ">"
+    sec, nsec = struct.unpack_from(order + "iI", data, 4)
+    total = sec * 1_000_000_000 + nsec + int(delta_ns)
+    return data[:4] + struct.pack(order + "iI", total // 1_000_000_000, total % 1_000_000_000) + data[12:]
 
 
 # --- bag discovery, topic filter and remap -----------------------------------------------------
@@ -103,6 +135,8 @@ class PlayerConfig:
     align: str = "sequential"
     namespace_remap: Sequence[str] = ()
     max_loops: int = 0  # with loop: stop after this many passes (0 = forever)
+    shift_stamps: bool = False  # with loop: pass k's stamps k × (duration + LOOP_GAP_NS) later
+    decompress: bool = False  # compressed camera images → raw sensor_msgs/Image on the image topic
 
 
 @dataclass(frozen=True)
@@ -127,16 +161,17 @@ class BagInfo:
     counts: dict[str, int]
 
 
-def _bag_info(path: Path) -> BagInfo:
+def _bag_info(path: Path, decompress: bool = False) -> BagInfo:
     reader = bagio.open_bag(path)
     try:
         topics, counts = {}, {}
-        for c in reader.connections:
+        for c, raw in bagio.read_plan(reader.connections, None, decompress):
             qos = getattr(c.ext, "offered_qos_profiles", None) or []
             latched = any(getattr(q.durability, "name", "") == "TRANSIENT_LOCAL" for q in qos) \
                 or c.topic.endswith("/domain")
-            topics[c.topic] = (c.msgtype, latched)
-            counts[c.topic] = counts.get(c.topic, 0) + int(c.msgcount)
+            name = raw or c.topic  # with decompress, X/compressed plays as X (sensor_msgs/Image)
+            topics[name] = (bagio.IMAGE if raw else c.msgtype, latched)
+            counts[name] = counts.get(name, 0) + int(c.msgcount)
         if not reader.message_count:
             raise InputError(f"bag {path} holds no messages")
         # rosbags end_time is one past the last stamp
@@ -157,6 +192,7 @@ class Player:
         self.remaps = parse_remaps(config.namespace_remap)
         self.poses = read_poses_txt(Path(config.poses_file)) if config.poses_file else None
         self.errors: list[str] = []
+        self.errors_dropped = 0
         self.poses_missing = 0
         paths, errs = find_bags(config.bags)
         for e in errs:
@@ -164,7 +200,7 @@ class Player:
         self.bags: list[BagInfo] = []
         for p in paths:
             try:
-                self.bags.append(_bag_info(p))
+                self.bags.append(_bag_info(p, config.decompress))
             except InputError as exc:
                 self._error(f"skipping bag: {exc}")
         self.offset_ns = int(round(config.start_offset_s * 1e9))
@@ -181,11 +217,17 @@ class Player:
                              f"({self.duration_ns / 1e9:.3f} s)")
 
     def _error(self, text: str) -> None:
-        self.errors.append(text)
-        logger.error("%s", text)
+        if len(self.errors) < MAX_ERRORS:
+            self.errors.append(text)
+            logger.error("%s", text)
+        else:
+            self.errors_dropped += 1
 
     def _selected(self, b: BagInfo) -> list[str]:
-        return [t for t in b.topics if topic_selected(t, self.config.topics)]
+        def selected(t: str) -> bool:
+            raw = bagio.raw_image_topic(t, b.topics[t][0])
+            return topic_selected(t, self.config.topics) or (raw is not None and topic_selected(raw, self.config.topics))
+        return [t for t in b.topics if selected(t)]
 
     @property
     def topics(self) -> dict[str, tuple[str, bool]]:
@@ -209,7 +251,7 @@ class Player:
         """(timeline ns, bag index, message) of one bag; a damaged bag ends its stream with an error."""
         b = self.bags[i]
         try:
-            for m in bagio.iter_bag(b.path, self._selected(b)):
+            for m in bagio.iter_bag(b.path, self._selected(b), decompress=self.config.decompress):
                 yield m.stamp_ns - b.start_ns + self._shift[i], i, m
         except InputError as exc:
             self._error(f"stopping bag {i} ({b.path}) early: {exc}")
@@ -229,12 +271,21 @@ class Player:
             for t, i, m in self._one_pass():
                 if t < self.offset_ns and not self.bags[i].topics[m.topic][1]:
                     continue
-                data = self._substitute_pose(m)
+                try:
+                    data = self._substitute_pose(m)
+                except InputError as exc:  # a compressed image that does not decode (decompress)
+                    self._error(f"skipping a message of bag {i} ({self.bags[i].path}): {exc}")
+                    continue
                 if data is None:
                     continue
                 clock = m.stamp_ns if self.config.align == "sequential" else self._clock0 + t
+                stamp, shift = m.stamp_ns, k * self.stamp_shift_ns
+                if shift:
+                    stamp, clock = stamp + shift, clock + shift
+                    if has_header(m.msgtype):
+                        data = shift_header_stamp(data, shift)
                 n += 1
-                yield PlayItem(remap_topic(m.topic, self.remaps), m.msgtype, m.stamp_ns,
+                yield PlayItem(remap_topic(m.topic, self.remaps), m.msgtype, stamp,
                                k * loop_ns + max(t - self.offset_ns, 0), clock, data,
                                self.bags[i].topics[m.topic][1], i, k)
             k += 1
@@ -243,6 +294,13 @@ class Player:
         if self.poses_missing:
             logger.warning("%d pose messages had no frame in %s and were not published",
                            self.poses_missing, self.config.poses_file)
+
+    @property
+    def stamp_shift_ns(self) -> int:
+        """Stamp shift between two passes (0 without ``loop`` and ``shift_stamps``)."""
+        if not (self.config.loop and self.config.shift_stamps):
+            return 0
+        return self.duration_ns + LOOP_GAP_NS
 
     def _substitute_pose(self, m: bagio.BagMessage) -> bytes | None:
         """The message's CDR bytes, or for camera poses with a poses file the file's pose (None:

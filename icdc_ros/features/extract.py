@@ -21,6 +21,7 @@ from tqdm import tqdm
 
 from icdc_ros.features.h5io import write_features
 from icdc_ros.features.registry import REGISTRY, build_extractor
+from icdc_ros.features.weights import WEIGHTS_HELP
 from icdc_ros.utils import InputError, atomic_path, check_output_path, logger
 
 MAX_IMAGE_SIDE = 8192  # px; larger images are refused (downscale them first)
@@ -65,12 +66,12 @@ def image_names(paths: list[Path], root: Path | None) -> list[tuple[str, Path]]:
 def main(extractor_name: str, images: list[Path], out: Path, weights: Path | None = None, max_keypoints: int = 5000,
          device: str | None = None, image_root: Path | None = None, overwrite: bool = False) -> Path:
     out = Path(out)
-    check_output_path(out, overwrite)
+    check_output_path(out, overwrite, "extract")
     named = image_names([Path(p) for p in images], image_root)
     if not named:
         raise InputError("no images given")
     extractor = build_extractor(extractor_name, weights, max_keypoints=max_keypoints, device=device)
-    with atomic_path(out) as tmp, h5py.File(tmp, "w") as f:
+    with atomic_path(out, "extract") as tmp, h5py.File(tmp, "w") as f:
         f.attrs["extractor"] = extractor_name
         f.attrs["weights"] = str(weights or "")
         for name, path in tqdm(named, desc="extract", unit="img", disable=len(named) < 2):
@@ -94,7 +95,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("images", nargs="+", type=Path, metavar="IMAGE", help="image files (8-bit gray or RGB)")
     parser.add_argument("--extractor", required=True, choices=sorted(REGISTRY),
                         help="; ".join(f"{k}: {e.help}" for k, e in sorted(REGISTRY.items())))
-    parser.add_argument("--weights", type=Path, default=None, help="checkpoint (default: the extractor's own)")
+    parser.add_argument("--weights", type=Path, default=None,
+                        help=f"checkpoint (default: the extractor's own; {WEIGHTS_HELP})")
     parser.add_argument("--max-keypoints", type=int, default=5000, help="top-k keypoints per image by score")
     parser.add_argument("--out", type=Path, required=True, help="output features.h5 (hloc layout)")
     parser.add_argument("--image-root", type=Path, default=None,

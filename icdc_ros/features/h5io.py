@@ -36,18 +36,43 @@ def write_features(path: Path | h5py.File, name: str, feats: dict[str, np.ndarra
         grp.create_dataset(key, data=value)
 
 
+def open_h5(path: Path, what: str = "features file") -> h5py.File:
+    """An h5 file opened for reading; a missing or unreadable (truncated, not HDF5) file raises
+    InputError naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{what} {path} does not exist")
+    try:
+        return h5py.File(path, "r")
+    except OSError as exc:
+        raise InputError(f"cannot read {what} {path}: not a readable HDF5 file ({exc})") from exc
+
+
+def _read(path: Path, grp: h5py.Group, key: str) -> np.ndarray:
+    try:
+        return grp[key][()]
+    except OSError as exc:  # a damaged dataset in an h5 file that opened
+        raise InputError(f"cannot read {grp.name}/{key} of {path}: {exc}") from exc
+
+
 def read_features(path: Path, name: str, keys: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
-    with h5py.File(path, "r") as f:
-        if name not in f:
+    """The arrays of image ``name``: all of its group, or exactly ``keys`` (a missing one raises
+    InputError naming file, image and key)."""
+    with open_h5(path) as f:
+        if name not in f or not isinstance(f[name], h5py.Group):
             raise InputError(f"{path} holds no features for image {name!r}")
         grp = f[name]
-        return {k: grp[k][()] for k in (keys or grp.keys()) if isinstance(grp.get(k), h5py.Dataset)}
+        if keys is not None:
+            missing = [k for k in keys if not isinstance(grp.get(k), h5py.Dataset)]
+            if missing:
+                raise InputError(f"{path}: the features of image {name!r} have no {', '.join(missing)}")
+        return {k: _read(path, grp, k) for k in (keys or grp.keys()) if isinstance(grp.get(k), h5py.Dataset)}
 
 
 def list_names(path: Path) -> list[str]:
     """Image names in a features file (groups that hold ``keypoints``)."""
     names: list[str] = []
-    with h5py.File(path, "r") as f:
+    with open_h5(path) as f:
         f.visititems(lambda n, obj: names.append(n) if isinstance(obj, h5py.Group) and "keypoints" in obj else None)
     return names
 
@@ -75,9 +100,11 @@ def _find_pair(f: h5py.File, name0: str, name1: str) -> tuple[str, bool]:
 
 def read_matches(path: Path, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray]:
     """Matched index pairs (M×2, into name0's and name1's keypoints) and their scores (M)."""
-    with h5py.File(path, "r") as f:
+    with open_h5(path, "matches file") as f:
         pair, reverse = _find_pair(f, name0, name1)
-        m0, s0 = f[pair]["matches0"][()], f[pair]["matching_scores0"][()]
+        if "matching_scores0" not in f[pair]:
+            raise InputError(f"{path}: pair {pair!r} has no matching_scores0")
+        m0, s0 = _read(path, f[pair], "matches0"), _read(path, f[pair], "matching_scores0")
     idx = np.where(m0 != -1)[0]
     matches = np.stack([idx, m0[idx]], -1).astype(np.int64)
     if reverse:

@@ -19,16 +19,16 @@ return. ``official_to_ours`` converts official keypoints (e.g. the golden files)
 from __future__ import annotations
 
 import ast
-import pickle
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from icdc_ros.utils import InputError, logger
+from icdc_ros.utils import InputError, load_weights_only, logger
 
 ARCHITECTURE = "Quad_L2Net_ConfCFS"
 RGB_MEAN = (0.485, 0.456, 0.406)  # ImageNet normalisation, as the official data loader
@@ -122,11 +122,15 @@ class FusedR2D2(nn.Module):
     def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
         return r2d2_heads(self.trunk(x), self.clf, self.sal)
 
-    def maps(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        x = self.trunk(x)
+    def detection_maps(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(R, S) from the trunk output x: both 1x1 heads as one conv on x²."""
         h = self.head(x * x)
         softplus = F.softplus(h[:, 2:3])
-        return x, F.softmax(h[:, :2], dim=1)[:, 1:2], softplus / (1 + softplus)
+        return F.softmax(h[:, :2], dim=1)[:, 1:2], softplus / (1 + softplus)
+
+    def maps(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        x = self.trunk(x)
+        return (x, *self.detection_maps(x))
 
 
 # ---------------------------------------------------------------------------------------- loading
@@ -163,25 +167,26 @@ def _parse_net_string(net: str, path: Path) -> dict:
 def load_r2d2(path: str | Path, device: str | torch.device | None = None) -> R2D2Net:
     """Load an R2D2 checkpoint (official ``{'net', 'state_dict'}`` or ours / a bare state dict), eval mode.
 
-    Loaded with ``torch.load(weights_only=True)``: a checkpoint that needs pickle code execution is refused.
+    Loaded by ``load_weights_only``: a checkpoint that needs pickle code execution is refused.
     """
     path = Path(path)
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    if not path.is_file():
-        raise InputError(f"R2D2 weights {path} not found")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as exc:
-        raise InputError(f"refusing to load {path}: it needs pickle code execution, not a plain weights "
-                         f"file (torch.load(weights_only=True) failed: {str(exc).splitlines()[0]})") from exc
-    except Exception as exc:  # not a torch file at all
-        raise InputError(f"cannot read R2D2 weights {path}: {exc}") from exc
+    ckpt = load_weights_only(path, "R2D2 weights")
     if not isinstance(ckpt, dict):
         raise InputError(f"checkpoint {path} holds a {type(ckpt).__name__}, not a state dict")
-    kwargs = _parse_net_string(ckpt["net"], path) if isinstance(ckpt.get("net"), str) else dict(ckpt.get("arch", {}))
+    other = ckpt.get("extractor")
+    if isinstance(other, str) and not other.startswith("r2d2"):
+        raise InputError(f"checkpoint {path} holds a {other} network, not {ARCHITECTURE} (R2D2)")
+    arch = ckpt.get("arch", {})
+    if not isinstance(ckpt.get("net"), str) and not isinstance(arch, dict):
+        raise InputError(f"checkpoint {path}: its 'arch' entry is a {type(arch).__name__}, not R2D2's {{mchan, dim}}")
+    kwargs = _parse_net_string(ckpt["net"], path) if isinstance(ckpt.get("net"), str) else dict(arch)
     state = next((ckpt[k] for k in ("state_dict", "model") if isinstance(ckpt.get(k), dict)), ckpt)
     state = {k.removeprefix("module."): v for k, v in state.items() if isinstance(v, torch.Tensor)}
-    net = R2D2Net(**kwargs)
+    try:
+        net = R2D2Net(**kwargs)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"checkpoint {path}: architecture {kwargs} does not build {ARCHITECTURE} ({exc})") from exc
     keymap = _official_key_map(net.mchan, net.dim)
     state = {keymap.get(k, k): v for k, v in state.items()}
     own = net.state_dict()
@@ -265,7 +270,7 @@ def to_tensor(image: np.ndarray, device: torch.device | str = "cpu") -> torch.Te
 
 
 def _channels_last(x: torch.Tensor) -> torch.Tensor:
-    """NHWC on the CPU: oneDNN convolutions then skip a layout reorder per layer (~25 % faster here)."""
+    """NHWC on the CPU: oneDNN convolutions then skip a layout reorder per layer (bench/RESULTS_r2d2.md)."""
     return x.contiguous(memory_format=torch.channels_last) if x.device.type == "cpu" else x
 
 
@@ -282,16 +287,25 @@ def _levels_images(img: torch.Tensor, conf: MultiscaleConfig):
 
 @torch.inference_mode()
 def extract_multiscale(net: nn.Module, img: torch.Tensor, max_keypoints: int | None = 5000,
-                       conf: MultiscaleConfig = MultiscaleConfig()) -> dict[str, torch.Tensor]:
+                       conf: MultiscaleConfig = MultiscaleConfig(),
+                       tick: Callable[[str], None] | None = None) -> dict[str, torch.Tensor]:
     """Official multiscale R2D2 on one normalised image (1,3,H,W): keypoints (N,2) ours, scales, scores, descriptors (N,D).
 
     Sorted by decreasing score. ``net`` is an ``R2D2Net`` or its ``FusedR2D2`` (anything with ``maps``).
     Per level: S, R maps; 3x3 max-filter NMS on S; thresholds; score R*S; descriptors gathered.
+    ``tick(stage)``, when given, is called as each stage ends — per level "resize", "network" (``net.maps``),
+    "nms" (NMS, thresholds, scores, descriptors), then "topk" once — for timing breakdowns
+    (``icdc_ros.evaluation.timing``); it changes nothing in the result.
     """
     H, W = img.shape[-2:]
     kps, scales, scores, descs = [], [], [], []
     for (s, h, w, _), level_img in _levels_images(img, conf):
-        raw, R, S = net.maps(_channels_last(level_img))
+        x = _channels_last(level_img)
+        if tick is not None:
+            tick("resize")
+        raw, R, S = net.maps(x)
+        if tick is not None:
+            tick("network")
         S, R = S[0, 0], R[0, 0]
         # 3x3 non-maximum suppression on S, then the two thresholds
         peak = S == F.max_pool2d(S[None], 3, stride=1, padding=1)[0]
@@ -301,12 +315,17 @@ def extract_multiscale(net: nn.Module, img: torch.Tensor, max_keypoints: int | N
         scales.append(torch.full((len(y),), 32 / s, device=img.device))
         scores.append(R[y, x_] * S[y, x_])  # score = reliability x repeatability
         descs.append(F.normalize(raw[0][:, y, x_].t(), dim=1))  # D = x/||x|| at the keypoints only
+        if tick is not None:
+            tick("nms")
     kps, scales, scores, descs = (torch.cat(t) for t in (kps, scales, scores, descs))
     if max_keypoints and len(scores) > max_keypoints:
         order = torch.topk(scores, max_keypoints, sorted=True).indices
     else:
         order = torch.argsort(scores, descending=True)
-    return dict(keypoints=kps[order], scales=scales[order], scores=scores[order], descriptors=descs[order])
+    out = dict(keypoints=kps[order], scales=scales[order], scores=scores[order], descriptors=descs[order])
+    if tick is not None:
+        tick("topk")
+    return out
 
 
 @torch.inference_mode()
@@ -376,37 +395,3 @@ class R2D2Extractor:
         d = describe_at(self.fused, to_tensor(image, self.device), torch.as_tensor(keypoints),
                         None if scales is None else torch.as_tensor(scales), self.conf)
         return np.ascontiguousarray(d.cpu().numpy().T)
-
-
-@torch.inference_mode()
-def breakdown(extractor: R2D2Extractor, image: np.ndarray) -> dict[str, float]:
-    """Seconds per stage of one multiscale extraction (for bench/): resize, trunk, heads, NMS, top-k."""
-    import time
-    net, conf = extractor.fused, extractor.conf
-    t = dict(resize=0.0, trunk=0.0, heads=0.0, nms=0.0, topk=0.0)
-    clock = time.perf_counter
-    img, scores = to_tensor(image, extractor.device), []
-    levels, t0 = iter(_levels_images(img, conf)), clock()
-    for _, level_img in levels:
-        x = _channels_last(level_img)
-        t1 = clock()
-        x = net.trunk(x)
-        t2 = clock()
-        h = net.head(x * x)
-        R, S = F.softmax(h[:, :2], dim=1)[0, 1], F.softplus(h[0, 2])
-        S = S / (1 + S)
-        t3 = clock()
-        peak = (S == F.max_pool2d(S[None], 3, stride=1, padding=1)[0]) & (S >= conf.repeatability_thr) & (R >= conf.reliability_thr)
-        y, x_ = peak.nonzero(as_tuple=True)
-        scores.append(R[y, x_] * S[y, x_])
-        F.normalize(x[0][:, y, x_].t(), dim=1)
-        t4 = clock()
-        t["resize"] += t1 - t0
-        t["trunk"] += t2 - t1
-        t["heads"] += t3 - t2
-        t["nms"] += t4 - t3
-        t0 = clock()
-    t5 = clock()
-    torch.topk(torch.cat(scores), min(extractor.max_keypoints, sum(map(len, scores))))
-    t["topk"] = clock() - t5
-    return t

@@ -4,25 +4,32 @@
     feats = extractor.extract(image)            # keypoints N×2, descriptors D×N, scores N (+ extras)
     desc = extractor.describe(image, keypoints)  # D×N at given keypoints, no detection
 
-A new extractor registers with ``@register("name", needs_weights=...)`` on a factory taking
-``(weights, max_keypoints, device, **options)``.
+A new extractor registers with ``register("name", help=..., resolve_weights=...)(factory)``, the factory
+taking ``(weights, max_keypoints, device, **options)``. ``resolve_weights`` maps the user's weights (or
+None) to the checkpoint to load; it runs when an extractor is built, never at import. R2D2's finds the
+official weights (``icdc_ros.features.weights``: ``--weights``, ``$ICDC_R2D2_WEIGHTS``, the user cache,
+else a download).
 """
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Protocol, runtime_checkable
 
 import numpy as np
 
+from icdc_ros.features.weights import expected_r2d2_weights, resolve_r2d2_weights
 from icdc_ros.utils import InputError
 
-SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
-# The official weights (CC BY-NC-SA, never shipped): $ICDC_R2D2_WEIGHTS, else the shared data folder
-# beside a development checkout; `--weights` always wins.
-R2D2_DEFAULT_WEIGHTS = Path(os.environ.get("ICDC_R2D2_WEIGHTS", SHARED_DATA / "r2d2" / "r2d2_WASF_N16.pt"))
+
+def __getattr__(name: str):
+    """``R2D2_DEFAULT_WEIGHTS`` for existing callers, computed when read and never downloading:
+    ``expected_r2d2_weights()`` (the file may be absent). Code that needs the weights calls
+    ``resolve_r2d2_weights()``, which downloads them when missing."""
+    if name == "R2D2_DEFAULT_WEIGHTS":
+        return expected_r2d2_weights()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 @runtime_checkable
@@ -40,27 +47,37 @@ class Extractor(Protocol):
 @dataclass(frozen=True)
 class Entry:
     factory: Callable[..., Extractor]
-    default_weights: Path | None
+    default_weights: Path | None   # a fixed default checkpoint (None: the factory's own, or resolve_weights)
     help: str
+    resolve_weights: Callable[[Path | str | None], Path] | None = None  # the user's weights → the file to load
 
 
 REGISTRY: dict[str, Entry] = {}
 
 
-def register(name: str, default_weights: Path | None = None, help: str = "") -> Callable:
+def register(name: str, default_weights: Path | None = None, help: str = "",
+             resolve_weights: Callable[[Path | str | None], Path] | None = None) -> Callable:
     def deco(factory):
-        REGISTRY[name] = Entry(factory, default_weights, help)
+        REGISTRY[name] = Entry(factory, default_weights, help, resolve_weights)
         return factory
     return deco
 
 
-def build_extractor(name: str, weights: str | Path | None = None, max_keypoints: int = 5000,
-                    device: str | None = None, **options) -> Extractor:
+def resolve_weights(name: str, weights: str | Path | None = None) -> Path | None:
+    """The checkpoint extractor ``name`` loads for the user's ``weights`` (None: its default), resolved
+    now (R2D2: may download the official weights into the user cache)."""
     if name not in REGISTRY:
         raise InputError(f"unknown extractor {name!r}; known: {', '.join(sorted(REGISTRY))}")
     entry = REGISTRY[name]
-    weights = Path(weights) if weights else entry.default_weights
-    return entry.factory(weights=weights, max_keypoints=max_keypoints, device=device, **options)
+    if entry.resolve_weights is not None:
+        return entry.resolve_weights(weights or None)
+    return Path(weights) if weights else entry.default_weights
+
+
+def build_extractor(name: str, weights: str | Path | None = None, max_keypoints: int = 5000,
+                    device: str | None = None, **options) -> Extractor:
+    weights = resolve_weights(name, weights)
+    return REGISTRY[name].factory(weights=weights, max_keypoints=max_keypoints, device=device, **options)
 
 
 class CachedExtractor:
@@ -117,7 +134,7 @@ def _r2d2(weights, max_keypoints, device, **options):
 
     from icdc_ros.features.r2d2 import MultiscaleConfig, R2D2Extractor
     if weights is None:
-        raise InputError("extractor r2d2 needs --weights (or use r2d2_default for the official weights)")
+        raise InputError("extractor r2d2 needs weights")
     pyramid = {f.name for f in fields(MultiscaleConfig)}
     conf = {k: options.pop(k) for k in list(options) if k in pyramid}
     if conf:
@@ -133,8 +150,10 @@ def _r2d2(weights, max_keypoints, device, **options):
         raise InputError(f"R2D2 extractor options {sorted(options)}: {exc}") from exc
 
 
-register("r2d2", R2D2_DEFAULT_WEIGHTS, "R2D2 multiscale; --weights CKPT (official weights by default)")(_r2d2)
-register("r2d2_default", R2D2_DEFAULT_WEIGHTS, "R2D2 with the official r2d2_WASF_N16 weights")(_r2d2)
+register("r2d2", help="R2D2 multiscale; --weights CKPT (official weights by default)",
+         resolve_weights=resolve_r2d2_weights)(_r2d2)
+register("r2d2_default", help="R2D2 with the official r2d2_WASF_N16 weights (fetched on first use)",
+         resolve_weights=resolve_r2d2_weights)(_r2d2)
 
 
 def _sift(weights, max_keypoints, device, **options):

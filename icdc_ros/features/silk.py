@@ -28,7 +28,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
-from icdc_ros.utils import InputError
+from icdc_ros.utils import InputError, load_weights_only
 
 ARCHITECTURE = "silk"
 
@@ -138,21 +138,25 @@ def load_silk(path: str | Path, device: str | torch.device | None = None) -> SiL
     """A SiLK checkpoint written by ``icdc train-extractor --extractor silk`` (weights_only), eval mode."""
     path = Path(path)
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    if not path.is_file():
-        raise InputError(f"SiLK weights {path} not found")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise InputError(f"cannot read SiLK weights {path} with weights_only=True: {str(exc).splitlines()[0]}") from exc
+    ckpt = load_weights_only(path, "SiLK weights")
     if not isinstance(ckpt, dict) or ckpt.get("extractor") != ARCHITECTURE:
         got = ckpt.get("extractor", ckpt.get("net", "an unnamed network")) if isinstance(ckpt, dict) else type(ckpt).__name__
         raise InputError(f"checkpoint {path} holds {got}, not a {ARCHITECTURE} network")
-    net = SiLKNet(**ckpt["silk_arch"])
-    state = {k.removeprefix("module."): v for k, v in ckpt["state_dict"].items()}
+    arch, state = ckpt.get("silk_arch"), ckpt.get("state_dict")
+    if not isinstance(arch, dict) or not isinstance(state, dict):
+        raise InputError(f"checkpoint {path} lacks its {'silk_arch' if not isinstance(arch, dict) else 'state_dict'} "
+                         f"entry (damaged, or not written by icdc train-extractor)")
+    try:
+        net = SiLKNet(**arch)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"checkpoint {path}: silk_arch {arch} does not build a SiLKNet ({exc})") from exc
+    state = {k.removeprefix("module."): v for k, v in state.items()}
     try:
         net.load_state_dict(state)
     except RuntimeError as exc:
-        raise InputError(f"checkpoint {path} does not fit SiLKNet({ckpt['arch']}): {exc}") from exc
+        first = str(exc).strip().splitlines()
+        raise InputError(f"checkpoint {path} does not fit SiLKNet({arch}): "
+                         f"{' '.join(x.strip() for x in first[:3])}") from exc
     return net.eval().to(device)
 
 

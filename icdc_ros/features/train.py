@@ -7,7 +7,8 @@ R2D2 starts from the official weights by default (the paper fine-tunes them; ``-
 random weights); SiLK starts from scratch (its published weights are not reachable here). Each step
 draws ``batch`` pairs, augments them (``augment.py``) and takes one Adam step (naver/r2d2's lr 1e-4,
 weight decay 5e-4). Everything random is a function of (seed, rank, step), so a resumed run continues
-the same sequence. ``CKPT_DIR/latest.pt`` is always the newest complete checkpoint (written to a
+the same sequence (with a ``--steps`` budget, a run resumed after a kill ends on the weights of an
+uninterrupted one, bit for bit; ``--minutes`` stops where the clock says). ``CKPT_DIR/latest.pt`` is always the newest complete checkpoint (written to a
 temporary file and renamed); ``step_<N>.pt`` keep the last few. A checkpoint holds only tensors and
 plain values (``torch.load(weights_only=True)``): ``extractor``, ``arch`` (R2D2: mchan, dim — what
 ``load_r2d2`` reads) or ``silk_arch``, ``state_dict``, ``optimizer``, ``step``, ``config``, ``counters``,
@@ -15,8 +16,9 @@ plain values (``torch.load(weights_only=True)``): ``extractor``, ``arch`` (R2D2:
 held-out pairs (``dataset.is_held_out``), in eval mode, logged at the start and every ``val_every`` steps.
 
 Bad input is counted, never fatal: a pair whose file is missing, an empty pair or one with too few
-correspondences after cropping (redrawn), a non-finite loss or gradient (the step is skipped; under
-DDP the decision is taken on the all-reduced gradients, so every rank skips together).
+correspondences after cropping (redrawn), a non-finite loss or gradient (the step is skipped — no
+optimiser step, and the BN running statistics its forward pass moved are put back; under DDP the decision
+is all-reduced, so every rank skips together and the weights stay identical across ranks).
 
 CPU defaults (bench/RESULTS_train.md): see ``DEVICE_DEFAULTS``; bf16 autocast only where the CPU has
 native bf16 (``avx512_bf16`` / ``amx_bf16``) or on a CUDA device that supports it.
@@ -45,11 +47,11 @@ from icdc_ros.features.losses import ICDCLoss, R2D2LossConfig
 from icdc_ros.features.r2d2 import R2D2Net, load_r2d2
 from icdc_ros.features.registry import R2D2_DEFAULT_WEIGHTS
 from icdc_ros.features.silk import SiLKLoss, SiLKLossConfig, SiLKNet, arch_dict, load_silk
-from icdc_ros.utils import InputError, atomic_write_bytes, logger
+from icdc_ros.utils import InputError, atomic_write_bytes, load_weights_only, logger
 
 EXTRACTORS = ("r2d2", "silk")
 PRECISIONS = ("auto", "fp32", "bf16")
-# Measured (bench/RESULTS_train.md): a CPU step must stay at a few seconds for training "in minutes".
+# Sized so that a CPU step stays at a few seconds, for training "in minutes" (bench/RESULTS_train.md).
 DEVICE_DEFAULTS = {"cpu": dict(batch=2, crop=128, steps=300, silk_width=0.5),
                    "cuda": dict(batch=8, crop=192, steps=20000, silk_width=1.0)}
 
@@ -135,8 +137,8 @@ def build_model(cfg: TrainConfig, device: torch.device) -> nn.Module:
 
 def _refuse_other_architecture(path: str, extractor: str) -> None:
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception:
+        ckpt = load_weights_only(path, "--init checkpoint")
+    except InputError:
         return  # the loader reports unreadable files
     other = ckpt.get("extractor") if isinstance(ckpt, dict) else None
     if other and other != extractor:
@@ -186,6 +188,8 @@ class Trainer:
         latest = self.out_dir / "latest.pt"
         if latest.exists() and not (resume or overwrite):
             raise InputError(f"{self.out_dir} already holds checkpoints; pass --resume to continue or --overwrite")
+        if self.rank == 0:
+            remove_stale_temporaries(self.out_dir)
         self.net = build_model(self.cfg, self.device)
         self.loss_fn = build_loss(self.cfg).to(self.device)
         params = [p for p in self.net.parameters() if p.requires_grad]
@@ -271,6 +275,7 @@ class Trainer:
         gen = torch.Generator().manual_seed(hash((self.cfg.seed, self.rank, self.step)) & 0x7FFFFFFF)
         self.model.train()
         self.opt.zero_grad(set_to_none=False)
+        buffers = [b.detach().clone() for b in self.net.buffers()]  # BN statistics: a skipped step keeps them
         if pairs:
             loss, parts = self._forward_loss(self.model, pairs, gen)
         else:  # an empty batch on one DDP rank still joins the all-reduce with zero gradients
@@ -286,6 +291,9 @@ class Trainer:
             self.counters["batches_non_finite"] += 1
             logger.warning("step %d: non-finite loss or gradient; batch skipped", self.step)
             self.opt.zero_grad()
+            with torch.no_grad():  # the forward pass moved the BN running statistics (NaN, for a NaN batch)
+                for b, saved in zip(self.net.buffers(), buffers):
+                    b.copy_(saved)
             return None
         self.opt.step()
         self.counters["steps_trained"] += 1
@@ -339,7 +347,7 @@ class Trainer:
         return info
 
     def _resume(self, path: Path) -> None:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        ckpt = load_weights_only(path, "training checkpoint")
         if ckpt.get("extractor") != self.cfg.extractor:
             raise InputError(f"cannot resume {path}: it trains {ckpt.get('extractor')}, not {self.cfg.extractor}")
         try:
@@ -391,6 +399,14 @@ class Trainer:
             dist.all_reduce(flag, op=dist.ReduceOp.MAX)
             over = bool(flag.item())
         return over
+
+
+def remove_stale_temporaries(out_dir: Path) -> None:
+    """Remove the hidden checkpoint temporaries (``.latest.pt.*.tmp``, ``.step_<N>.pt.*.tmp``) a killed
+    run left in ``out_dir``: one training run owns a checkpoint directory, so none is being written."""
+    for p in Path(out_dir).glob(".*.pt.*.tmp"):
+        p.unlink(missing_ok=True)
+        logger.info("removed %s (left by an interrupted run)", p)
 
 
 def _plain(d):

@@ -27,7 +27,9 @@ import numpy as np
 from tqdm import tqdm
 
 from icdc_ros.data.poses_io import write_poses_txt
-from icdc_ros.features.registry import DEFAULT_EXTRACTOR, REGISTRY, Extractor, make_extractor  # noqa: F401
+from icdc_ros.features.registry import (DEFAULT_EXTRACTOR, REGISTRY, Extractor, make_extractor,  # noqa: F401
+                                        resolve_weights)
+from icdc_ros.features.weights import WEIGHTS_HELP
 from icdc_ros.geometry.camera import PinholeCamera
 from icdc_ros.geometry.poses import invert, quat_wxyz_to_xyzw, quat_xyzw_to_wxyz, pose_from_tq, pose_to_tq
 from icdc_ros.localization.pose import PoseConfig, PoseResult, localize_features
@@ -142,9 +144,10 @@ def main(map_dir: Path, bag: Path, out: Path, extractor: str = DEFAULT_EXTRACTOR
          k: int = 10, max_keypoints: int = 2048, cfg: PoseConfig | None = None, every: int = 1,
          extractor_options: str | dict | None = None, overwrite: bool = False) -> dict:
     out = Path(out)
-    check_output_path(out, overwrite)
+    check_output_path(out, overwrite, "localize")
     if retrieval not in RETRIEVALS:
         raise InputError(f"--retrieval must be one of {RETRIEVALS}, not {retrieval!r}")
+    resolve_weights(extractor, weights)  # a missing file (or a failed download) stops before the map is read
     images = map_images(map_dir, map_bags) if retrieval == "global" else None
     m = load_map(map_dir, images)
     ex = make_extractor(extractor, weights, max_keypoints, extractor_options)
@@ -170,7 +173,7 @@ def main(map_dir: Path, bag: Path, out: Path, extractor: str = DEFAULT_EXTRACTOR
         dp, dr = pose_errors(np.stack(list(poses.values())), np.stack([gt[n] for n in poses]))
         summary["error"] = {"median_position_m": float(np.median(dp)), "median_rotation_deg": float(np.median(dr)),
                             "within_0.5m_5deg": float(np.mean((dp <= 0.5) & (dr <= 5)) * len(poses) / len(records))}
-    with atomic_path(out) as tmp:
+    with atomic_path(out, "localize") as tmp:
         tmp.mkdir()
         write_poses_txt(tmp / "poses.txt", poses, comment=f"icdc localize {q.traj} against {map_dir}")
         write_hloc_results(tmp / "results_hloc.txt", poses)
@@ -184,7 +187,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--map", type=Path, required=True, help="map directory (MAP_DIR, MAP_DIR/joint, or a reference map)")
     p.add_argument("--bag", type=Path, required=True, help="query trajectory bag")
     p.add_argument("--extractor", default=DEFAULT_EXTRACTOR, choices=sorted(REGISTRY))
-    p.add_argument("--weights", default=None, help="extractor weights (must be those the map was built with)")
+    p.add_argument("--weights", default=None,
+                   help=f"extractor weights (must be those the map was built with; {WEIGHTS_HELP})")
     p.add_argument("--map-bags", nargs="+", type=Path, default=None,
                    help="bags holding the map's images (global retrieval); default: those in the map's report.json")
     p.add_argument("--retrieval", default="global", choices=RETRIEVALS,

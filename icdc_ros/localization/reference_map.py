@@ -180,7 +180,12 @@ def load_map(path: Path, images: dict[str, np.ndarray] | None = None, trajectori
         rec = pycolmap.Reconstruction(str(d / "model"))
     except Exception as exc:  # noqa: BLE001 — pycolmap raises plain RuntimeErrors
         raise InputError(f"map {d}: cannot read model/ ({exc})") from exc
-    report = json.loads((d / "report.json").read_text()) if (d / "report.json").is_file() else {}
+    try:
+        report = json.loads((d / "report.json").read_text()) if (d / "report.json").is_file() else {}
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"map {d}: report.json is not valid JSON ({exc})") from exc
+    if not isinstance(report, dict):
+        raise InputError(f"map {d}: report.json is not a JSON object")
     extractor = (report.get("config") or {}).get("extractor")
     if not extractor:
         raise InputError(f"map {d}: report.json names no extractor (config.extractor)")
@@ -192,6 +197,8 @@ def load_map(path: Path, images: dict[str, np.ndarray] | None = None, trajectori
     names, cams, T, kps, desc, scales = [], [], [], [], [], []
     for im in imgs:
         f = read_features(d / "features.h5", im.name)
+        if missing := [k for k in ("keypoints", "descriptors") if k not in f]:
+            raise InputError(f"map {d}: features.h5 has no {' and '.join(missing)} for image {im.name!r}")
         c = rec.camera(im.camera_id)
         fx, fy, cx, cy = c.params[:4] if c.model.name == "PINHOLE" else (c.params[0], c.params[0], *c.params[1:3])
         cams.append(PinholeCamera(c.width, c.height, fx, fy, cx - 0.5, cy - 0.5))

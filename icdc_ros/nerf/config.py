@@ -1,9 +1,13 @@
-"""Training/rendering configuration of block NeRFs (one dataclass; its hash names compatible weights)."""
+"""Training/rendering configuration of block NeRFs (one dataclass; its hash names compatible weights), and the
+process's compute device and thread count."""
 from __future__ import annotations
 
 import hashlib
 import json
+import os
 from dataclasses import asdict, dataclass, fields
+
+import torch
 
 from icdc_ros.utils import InputError
 
@@ -59,8 +63,8 @@ class NerfConfig:
     depth_sigma_rel: float = 0.01     # σ of the keypoint depth prior: rel · z + abs
     depth_sigma_abs_m: float = 0.03
     # dense stereo depth (stereo bags only; icdc_ros.nerf.stereo): SGBM pixels per cam0 frame as extra depth
-    # rays, each with σ = max(keypoint σ, z² σ_d / (f B)); 0 = off (the map's points only). On the stereo
-    # sample: median depth error 1.38 → 0.28 m (sunny), correspondences 55 → 80 % within 2 px
+    # rays, each with σ = max(keypoint σ, z² σ_d / (f B)); 0 = off (the map's points only). Its effect:
+    # bench/RESULTS_correspondences.md
     stereo_points_per_frame: int = 500
     stereo_rays_per_step: int = 128
     stereo_min_disparity_px: float = 3.0
@@ -108,3 +112,20 @@ class NerfConfig:
 
 def sha256_json(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()
+
+
+def device() -> torch.device:
+    """CUDA when present, else the CPU. No side effect on torch's thread count: that is the process's
+    choice (its entry point calls :func:`threads_from_env`; ``icdc experiment`` and the main job set theirs)."""
+    return torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
+
+
+def threads_from_env() -> int:
+    """For the NeRF verbs' and the depth_renderer node's processes: on CPU, torch intra-op threads =
+    $ICDC_TORCH_THREADS (default 1: on a shared, loaded machine more OpenMP threads spin against each other
+    and a training step gets slower; DESIGN §9). Returns the count. Only process entry points call it: a
+    library call that changed it would change the thread count of every later stage of its caller."""
+    n = max(1, int(os.environ.get("ICDC_TORCH_THREADS", "1")))
+    if not torch.cuda.is_available():
+        torch.set_num_threads(n)
+    return n

@@ -33,7 +33,7 @@ def export_transforms(nerf_dir: Path, bag: Path, block: str, out: Path) -> Path:
     if not idx:
         raise InputError(f"{bag}: none of {traj}/{block}'s training frames are in this bag")
     cam = fr.cameras[idx[0]]
-    with atomic_path(out) as tmp:
+    with atomic_path(out, "nerf-export") as tmp:
         (tmp / "images").mkdir(parents=True)
         frames = []
         for i in idx:
@@ -57,7 +57,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True, type=Path)
     p.add_argument("--overwrite", action="store_true")
     a = p.parse_args(argv)
-    check_output_path(a.out, a.overwrite)
+    check_output_path(a.out, a.overwrite, "nerf-export")
     print(export_transforms(a.nerf, a.bag, a.block, a.out))
     return 0
 

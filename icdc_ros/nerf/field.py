@@ -43,8 +43,8 @@ def _int32(p: int) -> int:
 class _CornerGather(torch.autograd.Function):
     """out[l, p] = Σ_c w[c, l, p] · table[idx[c, l, p]] for a table of S rows × F features; the gradient
     goes to the table only (positions are inputs, never learnt). Two-float rows are gathered as one
-    8-byte word each, and the backward scatters one feature plane at a time (both ~1.5× faster on CPU
-    than row-wise index_select / index_add)."""
+    8-byte word each, and the backward scatters one feature plane at a time (both faster on CPU than
+    row-wise index_select / index_add; bench/RESULTS_hashgrid.md)."""
 
     @staticmethod
     def forward(ctx, table: torch.Tensor, idx: torch.Tensor, w: torch.Tensor) -> torch.Tensor:

@@ -70,9 +70,7 @@ def load_frames(bag: Path, observations: dict | None = None) -> Frames:
     from icdc_ros.sfm.frames import load_trajectory
 
     trajs = [load_trajectory(bag, "cam0")]
-    reader = bagio.open_bag(bag)
-    topics = {c.topic for c in reader.connections}
-    reader.close()
+    topics = bagio.bag_topics(bag)  # compressed image topics appear under their raw names
     if bagio.topic(trajs[0].traj, f"{bagio.cam_ns('cam1')}/image_raw") in topics:   # stereo bag
         trajs.append(load_trajectory(bag, "cam1"))
     rows = sorted(((int(t.stamps_ns[i]), ci, t, i) for ci, t in enumerate(trajs) for i in range(len(t))),
@@ -123,7 +121,3 @@ def bag_digest(bag: Path) -> str:
 def model_digest(model: Path) -> str:
     files = sorted(p for p in Path(model).iterdir() if p.suffix in (".bin", ".txt") and p.is_file())
     return file_digest(files)
-
-
-def trajectory_of(bag: Path) -> str:
-    return bagio.bag_trajectory(bag)

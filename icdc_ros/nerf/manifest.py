@@ -4,15 +4,17 @@
 per frame, held-out frames, provenance). ``NERF_DIR/<traj>/block_<k>.json``: one block's manifest
 (bounds, scene transform, training/designated/held-out frames, keypoint depth error, status
 trained|abandoned + reason, provenance, config). ``NERF_DIR/<traj>/block_<k>.pt``: its weights, a dict of
-tensors only (fp16 field parameters, packed occupancy bits) — ``torch.load(weights_only=True)``.
+tensors only (fp16 field parameters, packed occupancy bits), read with ``icdc_ros.utils.load_weights_only``.
 ``block_<k>.ckpt.pt``: the resumable training checkpoint (removed when the block is done).
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import json
 from pathlib import Path
+from typing import Iterator
 
 import torch
 
@@ -36,8 +38,22 @@ def read_json(path: Path, what: str) -> dict:
         raise InputError(f"{what} {path} does not exist")
     try:
         return json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"{what} {path} is not valid JSON: {exc}") from exc
+
+
+@contextlib.contextmanager
+def reading(path: Path, what: str) -> Iterator[None]:
+    """Turn a missing entry or a wrong-typed value met while using the content of ``path`` (a
+    manifest, a partition, a weights dict) into one InputError naming the file."""
+    try:
+        yield
+    except InputError:
+        raise
+    except KeyError as exc:
+        raise InputError(f"{what} {path} has no entry {exc} (damaged, or written by another version)") from exc
+    except (TypeError, ValueError, AttributeError, IndexError) as exc:
+        raise InputError(f"{what} {path} is malformed: {exc}") from exc
 
 
 def save_tensors(path: Path, obj: dict) -> str:
@@ -49,23 +65,16 @@ def save_tensors(path: Path, obj: dict) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def load_tensors(path: Path, what: str = "weights") -> dict:
-    """torch.load with ``weights_only=True``: a file that needs pickle code execution is refused."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{what} {path} does not exist")
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # UnpicklingError for files that would execute code, or damage
-        raise InputError(f"{what} {path} refused: not a plain tensor file loadable with weights_only=True ({exc})") from exc
-
-
 def sha256_file(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def read_partition(nerf_dir: Path, traj: str) -> dict:
-    return read_json(traj_dir(nerf_dir, traj) / "blocks.json", f"NeRF partition of {traj}")
+    path = traj_dir(nerf_dir, traj) / "blocks.json"
+    part = read_json(path, f"NeRF partition of {traj}")
+    if not isinstance(part, dict):
+        raise InputError(f"NeRF partition of {traj} {path} is not a JSON object")
+    return part
 
 
 def config_of(manifest: dict) -> NerfConfig:

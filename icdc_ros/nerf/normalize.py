@@ -46,6 +46,14 @@ class SceneTransform:
         return SceneTransform(dR @ self.R, c, s)
 
 
+def camera_rays(T_w_c: np.ndarray, cam, uv: np.ndarray, tf: SceneTransform) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised (o_n, d_n) of pixels uv (N×2) so that x_n = o_n + z · d_n at z-depth z (metres)."""
+    d_c = np.stack([(uv[:, 0] - cam.cx) / cam.fx, (uv[:, 1] - cam.cy) / cam.fy, np.ones(len(uv))], -1)
+    d_n = tf.apply_dir(d_c @ T_w_c[:3, :3].T)
+    o_n = np.broadcast_to(tf.apply(T_w_c[None, :3, 3]), d_n.shape)
+    return o_n, d_n
+
+
 def drop_far_points(X_w: np.ndarray, cam_centers: np.ndarray, max_dist_m: float) -> np.ndarray:
     """Mask of points within ``max_dist_m`` of the camera that observes them (N×3 each)."""
     return np.linalg.norm(np.asarray(X_w) - np.asarray(cam_centers), axis=1) <= max_dist_m

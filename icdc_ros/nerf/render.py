@@ -21,12 +21,11 @@ from icdc_ros.geometry.camera import PinholeCamera
 from icdc_ros.geometry.poses import camera_center
 from icdc_ros.nerf import manifest as mf
 from icdc_ros.nerf.blocks import Block, block_for_position
-from icdc_ros.nerf.config import NerfConfig
+from icdc_ros.nerf.config import NerfConfig, device, threads_from_env
 from icdc_ros.nerf.field import NerfField
-from icdc_ros.nerf.normalize import SceneTransform
-from icdc_ros.nerf.sampler import OccupancyGrid
-from icdc_ros.nerf.train import camera_rays, device, render_batched, threads_from_env
-from icdc_ros.utils import InputError, atomic_write_bytes, check_output_path, logger
+from icdc_ros.nerf.normalize import SceneTransform, camera_rays
+from icdc_ros.nerf.sampler import OccupancyGrid, render_batched
+from icdc_ros.utils import InputError, atomic_write_bytes, check_output_path, load_weights_only, logger
 
 
 @dataclass
@@ -40,25 +39,32 @@ class BlockModel:
 
     @classmethod
     def load(cls, tdir: Path, man: dict) -> "BlockModel":
-        path = tdir / f"{man['name']}.json"
-        mf.check_block_manifest(man, path)
-        cfg = mf.config_of(man)
-        wpath = tdir / man["weights"]
-        if mf.sha256_file(wpath) != man["weights_sha256"]:
+        path = tdir / f"{man.get('name')}.json"
+        with mf.reading(path, "block manifest"):
+            mf.check_block_manifest(man, path)
+            cfg = mf.config_of(man)
+            wpath = tdir / man["weights"]
+            sha = man["weights_sha256"]
+            block, tf = Block.from_dict(man["block"]), SceneTransform.from_dict(man["transform"])
+        if not wpath.is_file():
+            raise InputError(f"{wpath}: the weights file that {path} names does not exist")
+        if mf.sha256_file(wpath) != sha:
             raise InputError(f"{wpath}: weights do not match the manifest's sha256 (stale or damaged block)")
-        w = mf.load_tensors(wpath)
+        w = load_weights_only(wpath, "NeRF block weights")
         dev = device()
-        field = NerfField(cfg, int(w["channels"])).to(dev)
-        try:
-            field.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in w["field"].items()})
-        except RuntimeError as exc:
-            raise InputError(f"{wpath}: weights do not fit the manifest's field config ({exc})") from exc
-        field.eval()
-        grid = None
-        if cfg.sampler == "occupancy":
-            grid = OccupancyGrid(cfg.cascades, cfg.grid_resolution, cfg.occupancy_threshold, cfg.grid_decay, dev)
-            grid.load_bits(w["occupancy"])
-        return cls(Block.from_dict(man["block"]), man, cfg, SceneTransform.from_dict(man["transform"]), field, grid)
+        with mf.reading(wpath, "NeRF block weights"):
+            field = NerfField(cfg, int(w["channels"])).to(dev)
+            try:
+                field.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in w["field"].items()})
+            except RuntimeError as exc:
+                raise InputError(f"{wpath}: weights do not fit the manifest's field config "
+                                 f"({' '.join(str(exc).split())})") from exc
+            field.eval()
+            grid = None
+            if cfg.sampler == "occupancy":
+                grid = OccupancyGrid(cfg.cascades, cfg.grid_resolution, cfg.occupancy_threshold, cfg.grid_decay, dev)
+                grid.load_bits(w["occupancy"])
+        return cls(block, man, cfg, tf, field, grid)
 
     def render(self, T_w_c: np.ndarray, camera: PinholeCamera) -> dict[str, np.ndarray]:
         """depth (crossing), depth_expected, depth_spread (0.25 to 0.75 crossing; H×W float32 metres), rgb
@@ -82,22 +88,29 @@ class TrajectoryRenderer:
         self.nerf_dir, self.traj = Path(nerf_dir), traj
         tdir = mf.traj_dir(nerf_dir, traj)
         self.partition = mf.read_partition(nerf_dir, traj)
-        self.blocks = [Block.from_dict(b) for b in self.partition["blocks"]]
+        with mf.reading(tdir / "blocks.json", f"NeRF partition of {traj}"):
+            self.blocks = [Block.from_dict(b) for b in self.partition["blocks"]]
+            provenance, self.designated = self.partition["provenance"], self.partition["designated"]
+            set(self.partition["held_out"])
         self.models: dict[int, BlockModel] = {}
         self.abandoned: dict[int, str] = {}
         for b in self.blocks:
-            if not (tdir / f"{b.name}.json").is_file():
+            mpath = tdir / f"{b.name}.json"
+            if not mpath.is_file():
                 self.abandoned[b.index] = "not trained (yet): no manifest"
                 continue
-            man = mf.read_json(tdir / f"{b.name}.json", f"block manifest of {traj}")
-            if man.get("provenance") != self.partition["provenance"]:
-                raise InputError(f"{tdir / (b.name + '.json')}: stale block (provenance {man.get('provenance')} ≠ the "
-                                 f"partition's {self.partition['provenance']}); retrain with icdc train-nerf --overwrite")
-            if man["status"] == "trained":
+            man = mf.read_json(mpath, f"block manifest of {traj}")
+            if not isinstance(man, dict):
+                raise InputError(f"block manifest of {traj} {mpath} is not a JSON object")
+            if man.get("provenance") != provenance:
+                raise InputError(f"{mpath}: stale block (provenance {man.get('provenance')} ≠ the "
+                                 f"partition's {provenance}); retrain with icdc train-nerf --overwrite")
+            with mf.reading(mpath, "block manifest"):
+                status = man["status"]
+            if status == "trained":
                 self.models[b.index] = BlockModel.load(tdir, man)
             else:
                 self.abandoned[b.index] = man.get("reason", "")
-        self.designated = self.partition["designated"]
         self.last_status = ""
         self.last_block: str | None = None
 
@@ -189,7 +202,7 @@ def render_bag(nerf_dir: Path, bag: Path, out: Path, frames: str = "all", scale:
     if not (0 < scale <= 4):
         raise InputError(f"--scale must be in (0, 4], got {scale}")
     traj = bagio.bag_trajectory(bag)
-    check_output_path(Path(out) / traj, overwrite)
+    check_output_path(Path(out) / traj, overwrite, "render-depth")
     r = load_renderer(nerf_dir, traj)
     r.check_bag(bag)
     todo = list(bag_frames(bag, frames, r))
@@ -205,6 +218,6 @@ def render_bag(nerf_dir: Path, bag: Path, out: Path, frames: str = "all", scale:
 
 def run(args: argparse.Namespace) -> int:
     threads_from_env()
-    check_output_path(args.out, args.overwrite)
+    check_output_path(args.out, args.overwrite, "render-depth")
     render_bag(args.nerf, args.bag, args.out, args.frames, args.scale, overwrite=True)
     return 0

@@ -46,7 +46,6 @@ class OccupancyGrid:
         self.occ = torch.ones(cascades, res ** 3, dtype=torch.bool, device=device)
         g = torch.stack(torch.meshgrid(*[torch.arange(res, device=device)] * 3, indexing="ij"), -1).reshape(-1, 3)
         self._cells = g.float()  # R³×3 (i, j, k) index order x, y, z
-        self.updates = 0
 
     def half(self, k: int) -> float:
         return 2.0 ** k / 2
@@ -103,10 +102,6 @@ class OccupancyGrid:
                 sig[idx[s:s + chunk]] = field.density(X[idx[s:s + chunk]])
             self.density[k] = torch.where(need, torch.maximum(self.density[k] * self.decay, sig), self.density[k])
             self.occ[k] = (1 - torch.exp(-self.density[k] * cell) > self.threshold) & self.visible[k]
-        self.updates += 1
-
-    def occupied_share(self) -> float:
-        return float(self.occ.float().mean())
 
     def state(self) -> dict:
         return {"density": self.density.clone(), "visible": self.visible.clone(), "occ": self.occ.clone()}
@@ -247,6 +242,14 @@ def render_rays(field: NerfField, grid: OccupancyGrid | None, cfg: NerfConfig, o
     if cfg.sampler == "proposal":
         out.update(prop_edges=ce, prop_weights=prop_w)
     return out
+
+
+@torch.no_grad()
+def render_batched(field: NerfField, grid: OccupancyGrid | None, cfg: NerfConfig, o: torch.Tensor, d: torch.Tensor,
+                   chunk: int = 8192) -> dict[str, torch.Tensor]:
+    """``render_rays`` without gradient in chunks of ``chunk`` rays: depth, depth_expected, depth_spread, rgb, acc."""
+    outs = [render_rays(field, grid, cfg, o[s:s + chunk], d[s:s + chunk], train=False) for s in range(0, len(o), chunk)]
+    return {k: torch.cat([x[k] for x in outs]) for k in ("depth", "depth_expected", "depth_spread", "rgb", "acc")}
 
 
 def interlevel_loss(edges: torch.Tensor, w: torch.Tensor, prop_edges: torch.Tensor, prop_w: torch.Tensor) -> torch.Tensor:

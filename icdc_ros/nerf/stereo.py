@@ -1,9 +1,9 @@
 """Dense stereo depth as NeRF supervision: OpenCV semi-global matching on the rectified cam0/cam1 pairs of a
 stereo trajectory, sampled into extra depth rays for ``icdc train-nerf`` (``NerfConfig.stereo_points_per_frame``).
 
-The sample's SIFT map gives ~55 points per frame, a fifth of them > 20 % off (road matches along their
-epipolar lines under forward motion, ``bench/RESULTS_correspondences.md``); SGBM gives depth at ~40 % of
-the pixels within its disparity floor. Its error grows as z² (σ_z = z² σ_d / (f B)), so each stereo point
+The sparse map gives few points per frame, and many of them are far off (road matches along their
+epipolar lines under forward motion, ``bench/RESULTS_correspondences.md``); SGBM gives depth at a large
+share of the pixels within its disparity floor. Its error grows as z² (σ_z = z² σ_d / (f B)), so each stereo point
 carries its own prior width, and pixels below ``stereo_min_disparity_px`` (far, where one disparity step is
 metres) are not used. The paper trains on both 4Seasons cameras; this is the dense form of that.
 """

@@ -12,7 +12,11 @@ lowest mean keypoint depth error; when none is below ``keypoint_error_threshold_
 the block retrains; after ``max_tries`` the block is abandoned (status + reason in its manifest). A run
 whose loss turns NaN, or that collapses (median rendered keypoint depth < collapse_ratio · median keypoint
 depth, i.e. density piled up at the camera), fails and is restarted. Checkpoints are atomic and periodic;
-a rerun resumes. ``--shard i/N`` trains the blocks j with j mod N = i (any scheduler can run shards).
+a rerun resumes. A checkpoint holds the run's weights, optimiser, occupancy grid and random state (ray
+generator and torch's global generator), so a run with a ``--steps`` budget resumes to the weights of an
+uninterrupted one, bit for bit; a ``--minutes`` budget ends where the clock says, and its learning-rate
+schedule follows the measured time, so such a run is not reproducible, interrupted or not.
+``--shard i/N`` trains the blocks j with j mod N = i (any scheduler can run shards).
 """
 from __future__ import annotations
 
@@ -29,45 +33,17 @@ from tqdm import tqdm
 from icdc_ros.geometry.poses import camera_center
 from icdc_ros.nerf import manifest as mf
 from icdc_ros.nerf.blocks import Block, make_blocks
-from icdc_ros.nerf.config import NerfConfig, sha256_json
+from icdc_ros.nerf.config import NerfConfig, device, sha256_json, threads_from_env
 from icdc_ros.nerf.field import NerfField
 from icdc_ros.nerf.inputs import (Frames, bag_digest, find_model, load_frames, model_digest,
                                   read_map_observations)
-from icdc_ros.nerf.normalize import SceneTransform, drop_far_points, fit_transform, share_inside_box
-from icdc_ros.nerf.sampler import OccupancyGrid, distortion_loss, interlevel_loss, render_rays
+from icdc_ros.nerf.normalize import SceneTransform, camera_rays, drop_far_points, fit_transform, share_inside_box
+from icdc_ros.nerf.sampler import OccupancyGrid, distortion_loss, interlevel_loss, render_batched, render_rays
 from icdc_ros.nerf.stereo import stereo_depth_points
-from icdc_ros.utils import InputError, logger
-
-
-def device() -> torch.device:
-    """CUDA when present, else the CPU. No side effect on torch's thread count: that is the process's
-    choice (its entry point calls :func:`threads_from_env`; ``icdc experiment`` and the main job set theirs)."""
-    return torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
-
-
-def threads_from_env() -> int:
-    """For the NeRF verbs' and the depth_renderer node's processes: on CPU, torch intra-op threads =
-    $ICDC_TORCH_THREADS (default 1: on the shared 2-core machine one thread ran a training step 4–10×
-    faster than two, OpenMP spinning under contention). Returns the count. Only process entry points
-    call it: a library call that changed it would slow every later stage of its caller (it once left
-    ``icdc experiment`` on one thread after its NeRF render stage)."""
-    import os
-
-    n = max(1, int(os.environ.get("ICDC_TORCH_THREADS", "1")))
-    if not torch.cuda.is_available():
-        torch.set_num_threads(n)
-    return n
+from icdc_ros.utils import InputError, load_weights_only, logger
 
 
 # --- rays --------------------------------------------------------------------------------------------
-
-def camera_rays(T_w_c: np.ndarray, cam, uv: np.ndarray, tf: SceneTransform) -> tuple[np.ndarray, np.ndarray]:
-    """Normalised (o_n, d_n) of pixels uv (N×2) so that x_n = o_n + z · d_n at z-depth z (metres)."""
-    d_c = np.stack([(uv[:, 0] - cam.cx) / cam.fx, (uv[:, 1] - cam.cy) / cam.fy, np.ones(len(uv))], -1)
-    d_n = tf.apply_dir(d_c @ T_w_c[:3, :3].T)
-    o_n = np.broadcast_to(tf.apply(T_w_c[None, :3, 3]), d_n.shape)
-    return o_n, d_n
-
 
 @dataclass
 class RaySet:
@@ -134,12 +110,6 @@ def depth_losses(out: dict, z: torch.Tensor, cfg: NerfConfig,
     return ce, l1
 
 
-@torch.no_grad()
-def render_batched(field, grid, cfg, o, d, chunk: int = 8192) -> dict[str, torch.Tensor]:
-    outs = [render_rays(field, grid, cfg, o[s:s + chunk], d[s:s + chunk], train=False) for s in range(0, len(o), chunk)]
-    return {k: torch.cat([x[k] for x in outs]) for k in ("depth", "depth_expected", "depth_spread", "rgb", "acc")}
-
-
 def keypoint_error(field, grid, cfg, kr: RaySet, n: int = 2000, seed: int = 0) -> tuple[float, float]:
     """(mean |crossing depth − z| in metres, NaN counted as |z|; median rendered / median z)."""
     g = torch.Generator().manual_seed(seed)
@@ -181,7 +151,7 @@ def train_run(cfg: NerfConfig, fr: Frames, idx: list[int], kps, tf: SceneTransfo
     """Train one run for ``budget_s`` seconds of training time, or for exactly ``max_steps`` steps when
     that is > 0 (a budget that does not depend on the machine's load); returns its weights and
     keypoint error (over the map's points and the ``stereo`` points together: with stereo the map's points
-    are the minority and the less accurate — a fifth of the sample's SIFT depths are > 20 % off)."""
+    are the minority and the less accurate, see ``icdc_ros.nerf.stereo``)."""
     dev = device()
     torch.manual_seed(seed)
     channels = 1 if fr.images[idx[0]].ndim == 2 else fr.images[idx[0]].shape[2]
@@ -204,6 +174,8 @@ def train_run(cfg: NerfConfig, fr: Frames, idx: list[int], kps, tf: SceneTransfo
         s_sigma = torch.from_numpy(np.concatenate([s for *_, s in stereo]).astype(np.float32)).to(dev)
         check = RaySet(*(torch.cat([getattr(kr, k), getattr(sr, k)]) for k in ("o", "d", "target")))
     gen = torch.Generator(device=dev).manual_seed(seed + step)
+    if state is not None and "rng" in state:  # continue both random streams where the checkpoint left them
+        restore_rng(state["rng"], gen, dev)
     total, unit = (max_steps, "step") if max_steps > 0 else (budget_s, "s")
 
     def spent() -> float:  # the budget used so far, in its unit
@@ -256,7 +228,8 @@ def train_run(cfg: NerfConfig, fr: Frames, idx: list[int], kps, tf: SceneTransfo
             bar.set_postfix(step=step, psnr=f"{-10 * math.log10(max(l_rgb.item(), 1e-10)):.1f}", l1=f"{l1.item():.3f}")
         if time.monotonic() - last_ckpt > cfg.checkpoint_every_s:
             ckpt.save_run({"field": field.state_dict(), "optim": opt.state_dict(),
-                           "grid": grid.state() if grid is not None else {}, "step": step, "elapsed_s": elapsed})
+                           "grid": grid.state() if grid is not None else {}, "step": step, "elapsed_s": elapsed,
+                           "rng": rng_state(gen, dev)})
             last_ckpt = time.monotonic()
     bar.close()
     err, med_ratio = keypoint_error(field, grid, cfg, check)
@@ -268,6 +241,24 @@ def train_run(cfg: NerfConfig, fr: Frames, idx: list[int], kps, tf: SceneTransfo
             "it_per_s": step / max(elapsed, 1e-9)}
 
 
+def rng_state(gen: torch.Generator, dev: torch.device) -> dict:
+    """The random state a run's next step draws from: its ray generator and torch's global generator (the
+    samplers' stratified jitter, the occupancy grid's update points), as uint8 tensors."""
+    st = {"rays": gen.get_state(), "torch": torch.get_rng_state()}
+    if dev.type == "cuda":
+        st["cuda"] = torch.cuda.get_rng_state(dev)
+    return st
+
+
+def restore_rng(st: dict, gen: torch.Generator, dev: torch.device) -> None:
+    """Set ``gen`` and torch's global generator(s) to a :func:`rng_state`, so that a resumed run draws what
+    the uninterrupted one would have drawn."""
+    gen.set_state(st["rays"])
+    torch.set_rng_state(st["torch"])
+    if dev.type == "cuda" and "cuda" in st:
+        torch.cuda.set_rng_state(st["cuda"], dev)
+
+
 class Checkpointer:
     """Atomic, periodic checkpoint of a block's training: finished runs' results + the current run's state."""
 
@@ -277,7 +268,7 @@ class Checkpointer:
 
     def load(self) -> None:
         if self.path.is_file():
-            d = mf.load_tensors(self.path, "NeRF checkpoint")
+            d = load_weights_only(self.path, "NeRF checkpoint")
             if d.get("provenance") != self.provenance:
                 raise InputError(f"checkpoint {self.path} is from other inputs or another config "
                                  f"(provenance {d.get('provenance')} ≠ {self.provenance}); remove it or pass --overwrite")
@@ -333,6 +324,7 @@ def train_block(cfg: NerfConfig, fr: Frames, blk: Block, held_out: set[int], min
     man["share_inside_box"] = {f"x{2 ** k}": share_inside_box(Xn, 2 ** k) for k in range(cfg.cascades)}
     logger.info("%s/%s: %d training frames, %d map points, %.0f %% inside the ×16 box (paper: ~80 %%)",
                 fr.traj, blk.name, len(idx), n_pts, 100 * man["share_inside_box"]["x16"])
+    remove_stale_temporaries(out_dir, blk.name)
     ckpt = Checkpointer(out_dir / f"{blk.name}.ckpt.pt", provenance)
     ckpt.load()
     rng = np.random.default_rng(cfg.seed + 1000 * blk.index)
@@ -384,6 +376,14 @@ def train_block(cfg: NerfConfig, fr: Frames, blk: Block, held_out: set[int], min
                              for x in runs_log))
 
 
+def remove_stale_temporaries(out_dir: Path, block: str) -> None:
+    """Remove the hidden temporaries (``.block_<k>.*.tmp``) a killed writer of this block's files left
+    behind. Only this block's: shards of one trajectory train different blocks in the same directory."""
+    for p in Path(out_dir).glob(f".{block}.*.tmp"):
+        p.unlink(missing_ok=True)
+        logger.info("removed %s (left by an interrupted run)", p)
+
+
 def blk_frames(fr: Frames, cam0_idx: list[int]) -> list[int]:
     """Frame indices (both cameras) whose stamp is that of one of the given cam0 frames."""
     c0 = fr.cam0_index()
@@ -415,7 +415,7 @@ def parse_shard(text: str | None) -> tuple[int, int]:
 
 def provenance_of(cfg: NerfConfig, bag_hash: str, map_hash: str, holdout_every: int, minutes: float,
                   steps: int = 0) -> str:
-    budget = {"steps": steps} if steps else {"minutes": minutes}  # a minutes budget hashes as it always did
+    budget = {"steps": steps} if steps else {"minutes": minutes}  # a minutes budget hashes without a steps key
     return sha256_json({"config": cfg.to_dict(), "bag": bag_hash, "map": map_hash, "holdout_every": holdout_every,
                         **budget})[:16]
 
@@ -464,6 +464,7 @@ def train(bags: list[Path], map_dir: Path, out: Path, cfg: NerfConfig, minutes: 
             keep = ("trained",) if retry_abandoned else ("trained", "abandoned")
             if old.get("provenance") == prov and old.get("status") in keep:
                 logger.info("%s/%s already %s; skipped", fr.traj, b.name, old["status"])
+                (tdir / f"{b.name}.ckpt.pt").unlink(missing_ok=True)  # a run killed before it removed it
                 manifests.append(old)
                 continue
         manifests.append(train_block(cfg, fr, b, held, minutes, tdir, prov, {"traj": fr.traj, "bag": bag}, steps))

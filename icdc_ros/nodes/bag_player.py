@@ -1,8 +1,10 @@
 """``bag_player`` node and its twin ``icdc play``: replay bags as ROS 2 topics (DESIGN §4).
 
 The node only wires ``icdc_ros.data.player.Player`` (the scheduler) to publishers: the bag's CDR
-bytes are published as they are (no deserialisation), one publisher per topic under the bag's full
-name (optionally prefix-remapped), plus ``/clock`` (rosgraph_msgs/Clock) and ``/diagnostics``.
+bytes are published as they are (no deserialisation), one publisher per topic under the bag's name
+(optionally prefix-remapped) made relative to the node's namespace — ``/BC1/camera/image_raw`` is
+published as ``BC1/camera/image_raw``: the same name at the root namespace, ``/robot/BC1/...`` under
+``__ns:=/robot`` — plus ``/clock`` (rosgraph_msgs/Clock) and ``/diagnostics`` (absolute).
 
 Pacing runs inside the executor: one timer callback publishes what is due and re-arms itself for
 the next due message, so the node never blocks its executor (and never publishes from another
@@ -20,6 +22,9 @@ with no wait set rebuilt per turn. The 0-period timer is never ``reset()`` from 
 under the EventsExecutor each reset queues one more firing, which doubled the ticks per turn and
 overflowed the subscribers' queues. More than one message per topic per callback gained nothing
 measurable and loses messages once two ticks run back to back, so it stays at one.
+
+A start-up parameter value of the wrong type or refused by its check (``invalid_parameter`` on
+/diagnostics), like a bag that cannot be opened at all, plays nothing: an ERROR status says why.
 """
 from __future__ import annotations
 
@@ -34,34 +39,52 @@ from rosgraph_msgs.msg import Clock
 
 from icdc_ros.data.player import ALIGN_MODES, Pacer, Player, PlayerConfig, PlayItem
 from icdc_ros.ros.convert import stamp_to_ros
-from icdc_ros.ros.node_base import (ERROR, EXECUTORS, OK, WARN, Diagnostics, Param, declare_parameters, run_node,
-                                    load_parameter_file, make_executor, spin_for, spin_until)
+from icdc_ros.ros.node_base import (ERROR, EXECUTORS, INVALID_PARAMETER, OK, WARN, Diagnostics, Param, above, at_least,
+                                    declare_parameters, load_parameter_file, make_executor, one_of, relative_name,
+                                    run_node, set_timer_period, spin_for, spin_until)
 from icdc_ros.ros.qos import PROFILES, qos_for, reliable_qos
 from icdc_ros.ros.types import msg_class
 from icdc_ros.utils import InputError, logger
 
 NODE_NAME = "bag_player"
 PARAMS = {
-    "bags": Param([], "bag directories, their .mcap files, or folders searched recursively for bags; played in order"),
-    "rate": Param(1.0, "replay speed factor (1 = real time); <= 0 = as fast as in-process subscribers keep up"),
-    "loop": Param(False, "repeat the replay from start_offset_s when the bags end"),
-    "start_offset_s": Param(0.0, "skip this many seconds from the start of the timeline (latched topics still play)"),
-    "topics": Param([], "topic filter: full names (/BC1/camera/image_raw) or name suffixes (camera/pose); empty = all"),
+    "bags": Param([], "bag directories, their .mcap files, or folders searched recursively for bags; played in order",
+                  read_only=True),
+    "rate": Param(1.0, "replay speed factor (1 = real time); <= 0 = as fast as in-process subscribers keep up; "
+                       "a change at run time continues from the next message at the new speed"),
+    "loop": Param(False, "repeat the replay from start_offset_s when the bags end", read_only=True),
+    "max_loops": Param(0, "with loop: stop after this many passes (0 = until stopped)", read_only=True,
+                       check=at_least(0)),
+    "shift_stamps": Param(False, "with loop: publish pass k's header stamps and /clock k x (duration + 1 s) later, "
+                                 "so downstream nodes see new frames on every pass", read_only=True),
+    "start_offset_s": Param(0.0, "skip this many seconds from the start of the timeline (latched topics still play)",
+                            read_only=True),
+    "topics": Param([], "topic filter: full names (/BC1/camera/image_raw) or name suffixes (camera/pose); empty = all",
+                    read_only=True),
     "poses_file": Param("", "poses.txt (frame_identity tx ty tz qx qy qz qw, T_w_c) published as camera/pose and "
-                            "camera1/pose instead of the bag's; frames missing from it get no pose; empty = bag poses"),
-    "align": Param("sequential", f"how several bags play: {' | '.join(ALIGN_MODES)} (start: first stamps aligned)"),
-    "namespace_remap": Param([], "name prefix remaps OLD=NEW, e.g. /BC1=/query"),
-    "qos_profile": Param("reliable", f"QoS of the replayed topics: {' | '.join(PROFILES)} (latched topics stay latched)"),
-    "qos_depth": Param(10, "keep-last depth of the replayed topics"),
-    "publish_clock": Param(True, "publish /clock (rosgraph_msgs/Clock) from the bag time"),
+                            "camera1/pose instead of the bag's; frames missing from it get no pose; empty = bag poses",
+                        read_only=True),
+    "align": Param("sequential", f"how several bags play: {' | '.join(ALIGN_MODES)} (start: first stamps aligned)",
+                   read_only=True, check=one_of(*ALIGN_MODES)),
+    "namespace_remap": Param([], "name prefix remaps OLD=NEW of the bag's names, e.g. /BC1=/query (before the names "
+                                 "are made relative to the node's namespace)", read_only=True),
+    "qos_profile": Param("reliable", f"QoS of the replayed topics: {' | '.join(PROFILES)} (latched topics stay "
+                                     "latched; reliable matches best-effort and reliable subscribers)",
+                         read_only=True, check=one_of(*PROFILES)),
+    "qos_depth": Param(10, "keep-last depth of the replayed topics", read_only=True, check=at_least(1)),
+    "decompress": Param(False, "replay compressed camera images (<image topic>/compressed) decoded, as "
+                               "sensor_msgs/Image on the image topic; false = as stored", read_only=True),
+    "publish_clock": Param(True, "publish /clock (rosgraph_msgs/Clock) from the bag time", read_only=True),
     "wait_for_subscribers": Param(0, "before playing, wait until this many subscriptions (summed over the replayed "
-                                     "topics) matched, or, given a list of topic names, until each has one", dynamic=True),
+                                     "topics) matched, or, given a list of the bag's topic names, until each has one",
+                                  dynamic=True),
     "wait_timeout_s": Param(10.0, "give up waiting for subscribers after this long and play anyway (<= 0: wait forever)"),
     "start_delay_s": Param(0.2, "pause between subscribers matched (or start-up) and the first message, so that "
-                                "discovery settles on the subscribers' side too"),
-    "progress_period_s": Param(5.0, "period of the progress log line and /diagnostics status"),
+                                "discovery settles on the subscribers' side too", check=at_least(0.0)),
+    "progress_period_s": Param(5.0, "period of the progress log line and /diagnostics status", check=above(0.0)),
     "executor": Param("events", f"executor that main() and icdc play spin the node in: {' | '.join(EXECUTORS)} "
-                                "(events = rclpy.experimental.EventsExecutor, faster; single = SingleThreadedExecutor)"),
+                                "(events = rclpy.experimental.EventsExecutor, faster; single = SingleThreadedExecutor)",
+                      read_only=True, check=one_of(*EXECUTORS)),
 }
 MAX_BATCH_S = 0.02  # longest a single timer callback publishes before yielding to the executor
 
@@ -69,22 +92,25 @@ MAX_BATCH_S = 0.02  # longest a single timer callback publishes before yielding 
 def config_from_params(p: dict) -> PlayerConfig:
     """Scheduler configuration from the node's parameter values (shared by node and twin)."""
     return PlayerConfig(bags=list(p["bags"]), rate=float(p["rate"]), loop=bool(p["loop"]),
+                        max_loops=int(p["max_loops"]), shift_stamps=bool(p["shift_stamps"]),
                         start_offset_s=float(p["start_offset_s"]), topics=list(p["topics"]),
-                        poses_file=p["poses_file"] or None, align=p["align"], namespace_remap=list(p["namespace_remap"]))
+                        poses_file=p["poses_file"] or None, align=p["align"], namespace_remap=list(p["namespace_remap"]),
+                        decompress=bool(p["decompress"]))
 
 
 class BagPlayerNode(Node):
-    """Replays bags; ``done`` (a Future) completes when the bags ended (never with ``loop``)."""
+    """Replays bags; ``done`` (a Future) completes when the bags ended (with ``loop``: after
+    ``max_loops`` passes, never when it is 0)."""
 
     def __init__(self, node_name: str = NODE_NAME, **kwargs):
         super().__init__(node_name, **kwargs)
-        self.p = declare_parameters(self, PARAMS)
+        self.diagnostics = Diagnostics(self)
+        self.p = declare_parameters(self, PARAMS, self._on_parameters, self.diagnostics)
         self.done = Future()
         self.sent = 0
         self.ticks = 0  # timer callbacks run
         self.started_ns: int | None = None  # time.monotonic_ns() when playing began (before opening the first bag)
         self.errors: list[str] = []
-        self.diagnostics = Diagnostics(self)
         self._pubs: dict[str, object] = {}
         self._next: PlayItem | None = None
         self._iter = iter(())
@@ -93,10 +119,12 @@ class BagPlayerNode(Node):
         self._t0 = time.monotonic()
         self.pacer = Pacer(float(self.p["rate"]))
         try:
+            if INVALID_PARAMETER in self.diagnostics.faults:  # a replay other than the one asked for is wrong
+                raise InputError(f"not playing: {self.diagnostics.last[INVALID_PARAMETER]}")
             self.player = Player(config_from_params(self.p))
             topics = self.player.topics
             for t, (msgtype, latched) in topics.items():
-                self._pubs[t] = self.create_publisher(msg_class(msgtype), t, qos_for(
+                self._pubs[t] = self.create_publisher(msg_class(msgtype), relative_name(t), qos_for(
                     self.p["qos_profile"], latched, int(self.p["qos_depth"])))
         except InputError as exc:  # bad configuration: log it, publish an error status, play nothing
             self.player = None
@@ -113,6 +141,17 @@ class BagPlayerNode(Node):
         self._clock_pub = self.create_publisher(Clock, "/clock", reliable_qos(10)) if self.p["publish_clock"] else None
         self._timer = self.create_timer(0.0, self._tick)
         self._report_timer = self.create_timer(max(float(self.p["progress_period_s"]), 0.1), self._report)
+
+    def _on_parameters(self, changed: dict) -> None:
+        """Apply run-time parameter changes (the others are read when used)."""
+        if "rate" in changed:
+            pacer = Pacer(float(changed["rate"]))
+            item = self._peek() if self._started else None
+            if item is not None and pacer.rate > 0:  # the next message is due now, the rest at the new speed
+                pacer.start_ns = time.monotonic_ns() - int(item.play_ns / pacer.rate)
+            self.pacer = pacer
+        if "progress_period_s" in changed:
+            set_timer_period(self._report_timer, float(changed["progress_period_s"]))
 
     # --- publishing loop -------------------------------------------------------------------------
 
@@ -200,7 +239,8 @@ class BagPlayerNode(Node):
     def _report(self) -> None:
         elapsed = max(time.monotonic() - self._t0, 1e-9)
         total = self.player.messages_per_pass if self.player else 0
-        pct = 100.0 * self.sent / total if total and not self.p["loop"] else float("nan")
+        passes = int(self.p["max_loops"]) if self.p["loop"] else 1
+        pct = 100.0 * self.sent / (total * passes) if total and passes else float("nan")
         values = {"messages_sent": self.sent, "messages_per_pass": total, "percent_done": f"{pct:.1f}",
                   "rate_msgs_per_s": f"{self.sent / elapsed:.1f}", "errors": len(self.errors),
                   "poses_missing": self.player.poses_missing if self.player else 0,
@@ -238,19 +278,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("bags", nargs="+", metavar="BAG", help="bag directories, .mcap files or folders of bags")
     parser.add_argument("--rate", type=float, help="speed factor (default 1); <= 0 = as fast as possible")
     parser.add_argument("--loop", action="store_true", default=None, help="repeat until interrupted")
+    parser.add_argument("--max-loops", type=int, metavar="N", help="with --loop: stop after N passes")
+    parser.add_argument("--shift-stamps", action="store_true", default=None,
+                        help="with --loop: stamps of pass k shifted by k x (duration + 1 s): new frames each pass")
     parser.add_argument("--start", type=float, metavar="S", help="start offset in seconds")
     parser.add_argument("--topics", nargs="+", metavar="T", help="full names or name suffixes")
     parser.add_argument("--poses-file", metavar="F", help="refined poses.txt published as camera/pose")
     parser.add_argument("--align", choices=ALIGN_MODES, help="sequential (default) or start")
     parser.add_argument("--remap", nargs="+", metavar="OLD=NEW", help="name prefix remaps, e.g. /BC1=/query")
     parser.add_argument("--qos", choices=PROFILES, help="QoS profile of the replayed topics (default reliable)")
+    parser.add_argument("--decompress", action="store_true", default=None,
+                        help="replay compressed camera images decoded, as sensor_msgs/Image on the image topic")
     parser.add_argument("--no-clock", dest="clock", action="store_false", default=None, help="do not publish /clock")
     parser.add_argument("--wait-for-subscribers", type=int, metavar="N",
                         help="wait for N matched subscriptions before playing")
     parser.add_argument("--executor", choices=EXECUTORS,
                         help="events (rclpy.experimental.EventsExecutor, default, faster) or single (SingleThreadedExecutor)")
     parser.add_argument("--params-file", metavar="YAML",
-                        help="ROS parameter file (bag_player: ros__parameters:); command-line options override it")
+                        help="ROS parameter file (/**: ros__parameters:, as config/bag_player.yaml); command-line options override it")
     parser.add_argument("--dry-run", action="store_true",
                         help="print what would be published (play_ns topic msgtype stamp_ns bytes); no ROS graph")
 
@@ -263,7 +308,8 @@ def parameters_from_args(args: argparse.Namespace) -> dict:
     given = {"bags": [str(b) for b in args.bags], "rate": args.rate, "loop": args.loop, "start_offset_s": args.start,
              "topics": args.topics, "poses_file": args.poses_file, "align": args.align, "namespace_remap": args.remap,
              "qos_profile": args.qos, "publish_clock": args.clock, "wait_for_subscribers": args.wait_for_subscribers,
-             "executor": args.executor}
+             "executor": args.executor, "decompress": args.decompress, "max_loops": args.max_loops,
+             "shift_stamps": args.shift_stamps}
     values.update({k: v for k, v in given.items() if v is not None})
     return values
 

@@ -2,13 +2,19 @@
 dataset; twin of ``icdc train-extractor`` (the same ``icdc_ros.features.train.Trainer``).
 
 * follows ``data_dirs``' manifests (DESIGN §5): polled every ``poll_period_s`` and at once on each
-  ``/correspondences/pairs`` announcement (std_msgs/String JSON; a ``data_dir`` key adds that dataset);
+  ``correspondences/pairs`` announcement (std_msgs/String JSON; a ``data_dir`` key adds that dataset);
 * trains on a bounded replay buffer: the newest ``replay_size`` training pairs (held-out pairs never
   train; they give the held-out loss);
 * one training step per timer callback (``train_period_s``), once ``min_pairs`` pairs are known;
 * every ``checkpoint_every_steps`` steps writes ``out_dir/latest.pt`` atomically and announces it on
-  ``/extractor/checkpoint`` (std_msgs/String JSON ``{path, step, sha256}``, latched) so the localizer
-  can switch; progress and skip counters on ``/diagnostics``.
+  ``extractor/checkpoint`` (std_msgs/String JSON ``{path, step, sha256}``, latched) so the localizer
+  can switch; progress and skip counters on ``/diagnostics``. Topic names are relative to the node's
+  namespace (``/correspondences/pairs``, ``/extractor/checkpoint`` at the root); announcements are
+  reliable both ways (not a sensor stream: a lost one would lose a ``data_dir``).
+* the schedule (``min_pairs``, ``max_steps``, checkpoint / validation / timer periods, pausing) can be
+  changed at run time; what shapes the network, the optimiser or the data is read-only.
+* an announcement that is no JSON object, or names a ``data_dir`` that cannot be read, is a
+  ``bad_announcement`` fault (counted on /diagnostics, logged rate-limited); training goes on.
 """
 from __future__ import annotations
 
@@ -21,42 +27,45 @@ from std_msgs.msg import String
 
 from icdc_ros.features.dataset import CorrespondenceDataset
 from icdc_ros.features.train import EXTRACTORS, PRECISIONS, TrainConfig, Trainer
-from icdc_ros.ros.node_base import ERROR, OK, WARN, Diagnostics, Param, declare_parameters, run_node
+from icdc_ros.ros.node_base import (ERROR, OK, WARN, Diagnostics, Param, Recent, above, at_least, declare_parameters,
+                                    one_of, run_node, set_timer_period)
 from icdc_ros.ros.qos import latched_qos, reliable_qos
 from icdc_ros.utils import InputError
 
 NODE_NAME = "extractor_trainer"
 PARAMS = {
-    "data_dirs": Param([], "correspondence dataset directories (DESIGN §5) to follow"),
-    "out_dir": Param("checkpoints/extractor", "checkpoint directory (latest.pt = newest complete checkpoint)"),
-    "extractor": Param("r2d2", f"network to train: {' | '.join(EXTRACTORS)}"),
-    "init": Param("", "initial weights; empty = R2D2's official weights / SiLK from scratch; 'none' = random"),
-    "resume": Param(True, "continue from out_dir/latest.pt when it exists (else start afresh, replacing it)"),
-    "replay_size": Param(2000, "replay buffer: the newest this many training pairs are sampled"),
-    "min_pairs": Param(4, "start training once this many training pairs are known"),
-    "max_steps": Param(0, "stop training after this many steps (0 = never)"),
-    "checkpoint_every_steps": Param(50, "write and announce a checkpoint every this many steps"),
+    "data_dirs": Param([], "correspondence dataset directories (DESIGN §5) to follow", read_only=True),
+    "out_dir": Param("checkpoints/extractor", "checkpoint directory (latest.pt = newest complete checkpoint)", read_only=True),
+    "extractor": Param("r2d2", f"network to train: {' | '.join(EXTRACTORS)}", read_only=True, check=one_of(*EXTRACTORS)),
+    "init": Param("", "initial weights; empty = R2D2's official weights / SiLK from scratch; 'none' = random", read_only=True),
+    "resume": Param(True, "continue from out_dir/latest.pt when it exists (else start afresh, replacing it)", read_only=True),
+    "replay_size": Param(2000, "replay buffer: the newest this many training pairs are sampled", read_only=True, check=at_least(1)),
+    "min_pairs": Param(4, "start training once this many training pairs are known", check=at_least(0)),
+    "max_steps": Param(0, "stop training after this many steps (0 = never)", check=at_least(0)),
+    "checkpoint_every_steps": Param(50, "write and announce a checkpoint every this many steps", check=at_least(1)),
     "pause_after_checkpoint": Param(False, "stop stepping after each checkpoint until ``paused`` is set False again "
                                            "(a launch script localizes with the checkpoint first)"),
-    "train_period_s": Param(0.0, "pause between training steps (one step per timer callback)"),
-    "poll_period_s": Param(2.0, "period of re-reading the manifests"),
-    "diagnostics_period_s": Param(5.0, "period of the /diagnostics status"),
-    "batch": Param(0, "pairs per step (0 = the device default, train.DEVICE_DEFAULTS)"),
-    "crop": Param(0, "crop side in pixels (0 = the device default)"),
-    "lr": Param(1e-4, "Adam learning rate (naver/r2d2)"),
-    "seed": Param(0, "seed of sampling, augmentation and random initialisation"),
-    "held_out_fraction": Param(0.1, "fraction of pairs held out (by pair id hash) for the held-out loss"),
-    "val_every_steps": Param(50, "held-out loss every this many steps"),
-    "precision": Param("auto", f"{' | '.join(PRECISIONS)} (auto = bf16 only where native)"),
-    "device": Param("", "cpu | cuda (empty = cuda when present)"),
-    "mchan": Param(4, "R2D2 width without init weights (official 4)"),
-    "silk_width": Param(0.0, "SiLK width multiplier (0 = the device default: CPU 0.5, CUDA 1)"),
-    "freeze_layers": Param(0, "R2D2: freeze the first K trunk convs"),
-    "cross_peaky": Param(False, "keep L_peaky on cross-domain pairs (main-text reading)"),
-    "cross_reliability_grad": Param(False, "let the reliability learn from cross-domain pairs"),
-    "pairs_topic": Param("/correspondences/pairs", "announcements of new dataset entries (std_msgs/String JSON)"),
-    "checkpoint_topic": Param("/extractor/checkpoint", "checkpoint announcements (latched std_msgs/String JSON)"),
+    "train_period_s": Param(0.0, "pause between training steps (one step per timer callback)", check=at_least(0.0)),
+    "poll_period_s": Param(2.0, "period of re-reading the manifests", check=above(0.0)),
+    "diagnostics_period_s": Param(5.0, "period of the /diagnostics status", check=above(0.0)),
+    "batch": Param(0, "pairs per step (0 = the device default, train.DEVICE_DEFAULTS)", read_only=True),
+    "crop": Param(0, "crop side in pixels (0 = the device default)", read_only=True),
+    "lr": Param(1e-4, "Adam learning rate (naver/r2d2)", read_only=True),
+    "seed": Param(0, "seed of sampling, augmentation and random initialisation", read_only=True),
+    "held_out_fraction": Param(0.1, "fraction of pairs held out (by pair id hash) for the held-out loss", read_only=True),
+    "val_every_steps": Param(50, "held-out loss every this many steps", check=at_least(1)),
+    "precision": Param("auto", f"{' | '.join(PRECISIONS)} (auto = bf16 only where native)", read_only=True, check=one_of(*PRECISIONS)),
+    "device": Param("", "cpu | cuda (empty = cuda when present)", read_only=True),
+    "mchan": Param(4, "R2D2 width without init weights (official 4)", read_only=True),
+    "silk_width": Param(0.0, "SiLK width multiplier (0 = the device default: CPU 0.5, CUDA 1)", read_only=True),
+    "freeze_layers": Param(0, "R2D2: freeze the first K trunk convs", read_only=True),
+    "cross_peaky": Param(False, "keep L_peaky on cross-domain pairs (main-text reading)", read_only=True),
+    "cross_reliability_grad": Param(False, "let the reliability learn from cross-domain pairs", read_only=True),
+    "pairs_topic": Param("correspondences/pairs", "announcements of new dataset entries (std_msgs/String JSON)", read_only=True),
+    "checkpoint_topic": Param("extractor/checkpoint", "checkpoint announcements (latched std_msgs/String JSON)", read_only=True),
 }
+MAX_ERRORS = 100  # error texts kept (the newest)
+BAD_ANNOUNCEMENT = "bad_announcement"
 
 
 def config_from_params(p: dict) -> TrainConfig:
@@ -71,9 +80,9 @@ def config_from_params(p: dict) -> TrainConfig:
 class ExtractorTrainerNode(Node):
     def __init__(self, node_name: str = NODE_NAME, **kwargs):
         super().__init__(node_name, **kwargs)
-        self.p = declare_parameters(self, PARAMS)
         self.diagnostics = Diagnostics(self)
-        self.errors: list[str] = []
+        self.p = declare_parameters(self, PARAMS, self._on_parameters, self.diagnostics)
+        self.errors: Recent = Recent(MAX_ERRORS)
         self.announced: list[dict] = []
         self.last_loss: float | None = None
         self.val_loss: float | None = None
@@ -90,19 +99,30 @@ class ExtractorTrainerNode(Node):
             self.get_logger().error(str(exc))
         self.ckpt_pub = self.create_publisher(String, self.p["checkpoint_topic"], latched_qos())
         self.create_subscription(String, self.p["pairs_topic"], self._on_pairs, reliable_qos(100))
-        self.create_timer(max(float(self.p["poll_period_s"]), 0.05), self._poll)
+        self._poll_timer = self.create_timer(max(float(self.p["poll_period_s"]), 0.05), self._poll)
         self._train_timer = self.create_timer(max(float(self.p["train_period_s"]), 0.0), self._train)
-        self.create_timer(max(float(self.p["diagnostics_period_s"]), 0.1), self._report)
+        self._diag_timer = self.create_timer(max(float(self.p["diagnostics_period_s"]), 0.1), self._report)
         self._poll()
+
+    def _on_parameters(self, changed: dict) -> None:
+        for name, timer in (("poll_period_s", self._poll_timer), ("train_period_s", self._train_timer),
+                            ("diagnostics_period_s", self._diag_timer)):
+            if name in changed:
+                set_timer_period(timer, float(changed[name]))
+        if "max_steps" in changed and self._train_timer.is_canceled():  # a higher limit trains on
+            self._train_timer.reset()
 
     def _on_pairs(self, msg: String) -> None:
         try:
             entry = json.loads(msg.data)
-        except json.JSONDecodeError:
-            self.errors.append(f"unreadable {self.p['pairs_topic']} message: {msg.data[:80]!r}")
+            if not isinstance(entry, dict):
+                raise ValueError("not a JSON object")
+            if entry.get("data_dir") and self.trainer is not None:
+                self.dataset.add_dir(entry["data_dir"])
+        except (ValueError, InputError, OSError) as exc:
+            self.errors.append(f"unreadable {self.p['pairs_topic']} message {msg.data[:80]!r}: {exc}")
+            self.diagnostics.fault(BAD_ANNOUNCEMENT, self.errors[-1])
             return
-        if isinstance(entry, dict) and entry.get("data_dir"):
-            self.dataset.add_dir(entry["data_dir"])
         self._poll()
 
     def _poll(self) -> None:

@@ -35,11 +35,6 @@ def to_ros(rosbags_msg, msgtype: str):
     return deserialize_message(bagio.serialize(rosbags_msg, msgtype), msg_class(msgtype))
 
 
-def from_cdr(data: bytes, msgtype: str):
-    """rclpy message from CDR bytes (a bag record, or a ``raw=True`` subscription's payload)."""
-    return deserialize_message(data, msg_class(msgtype))
-
-
 def to_cdr(msg) -> bytes:
     """CDR bytes of an rclpy message (``Publisher.publish`` accepts them as they are)."""
     return serialize_message(msg)

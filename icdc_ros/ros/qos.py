@@ -1,10 +1,15 @@
 """QoS per topic kind (DESIGN §4).
 
-- replay / pipeline topics: reliable, keep-last with a bounded depth, volatile — the player paces
-  itself so that a subscriber can count every message;
-- latched topics (``domain``, ``/extractor/checkpoint``): reliable, transient-local, depth 1, so a
-  late subscriber still gets the last value;
-- ``sensor_data``: best-effort keep-last (live-like replay; may drop under load).
+- sensor streams a node subscribes (images, rendered depth, camera_info, poses): ``sensor_data`` =
+  best-effort keep-last by default, which matches best-effort drivers and reliable publishers alike
+  (a reliable subscription never matches a best-effort publisher); ``qos_profile: reliable`` where
+  every message must arrive (the main job, launch scripts, node-vs-twin tests);
+- what the nodes publish (replay, rendered depth, correspondences, poses, /diagnostics, /clock):
+  reliable, keep-last with a bounded depth, volatile — it matches either kind of subscriber; the
+  player paces itself so that a reliable subscriber can count every message;
+- latched topics (``domain``, ``extractor/checkpoint``): reliable, transient-local, depth 1, under
+  either profile, so a late subscriber still gets the last value;
+- announcements (``correspondences/pairs``): reliable both ways.
 """
 from __future__ import annotations
 
@@ -14,6 +19,7 @@ from icdc_ros.utils import InputError
 
 DEFAULT_DEPTH = 10
 PROFILES = ("reliable", "sensor_data")
+SUBSCRIBER_DEFAULT = "sensor_data"  # qos_profile of the sensor-stream subscriptions
 
 
 def reliable_qos(depth: int = DEFAULT_DEPTH) -> QoSProfile:

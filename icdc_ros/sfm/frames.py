@@ -58,7 +58,9 @@ def load_trajectory(bag: Path, cam: str = "cam0", images: bool = True, anchors_o
     gts: dict[int, np.ndarray] = {}
     camera = None
     wanted = [t_pose, t_gt, t_info] + ([t_img] if images else [])
+    seen: set[str] = set()
     for m in bagio.iter_bag(bag, wanted):
+        seen.add(m.topic)
         if m.topic == t_info and camera is not None:
             continue
         msg = m.decode()
@@ -76,9 +78,12 @@ def load_trajectory(bag: Path, cam: str = "cam0", images: bool = True, anchors_o
     stamps = sorted(s for s in poses if not images or s in imgs)
     if images and len(stamps) < len(imgs):
         logger.warning("%s: %d images have no pose and are skipped", bag, len(imgs) - len(stamps))
-    if not stamps or camera is None:
-        raise InputError(f"bag {bag} has no {'posed images' if images else 'poses'} of {cam} "
-                         f"(topics {t_img}, {t_pose}, {t_info})")
+    missing = [t for t in [t_pose, t_info] + ([t_img] if images else []) if t not in seen]
+    if missing:
+        raise InputError(f"bag {bag} has no messages on {', '.join(missing)} (needed for the {cam} trajectory)")
+    if not stamps:
+        raise InputError(f"bag {bag} has no {'posed images' if images else 'poses'} of {cam}"
+                         f"{' at its GNSS anchor stamps' if anchors_only else ''} (topics {t_img}, {t_pose})")
     gt = np.stack([gts[s] for s in stamps]) if all(s in gts for s in stamps) else None
     return Trajectory(traj, bag, [bagio.frame_identity(traj, cam, s) for s in stamps], np.asarray(stamps, np.int64),
                       camera, np.stack([poses[s] for s in stamps]), np.array([s in anchors for s in stamps]), gt,

@@ -17,16 +17,16 @@ GNSS anchoring (``--anchors``, measured in bench/RESULTS_refine.md):
   two anchors, whose relative pose is GNSS noise), the reprojection residuals weighed by
   ``keypoint_sigma_px`` — COLMAP's absolute and relative pose-prior costs in pycolmap's Ceres problem.
   The anchors' independent GNSS noise averages out through the visual shape and the VIO chain.
-  The VIO σ are the importer's measured step errors (bench/bench_refine.py, on the synthetic drives:
-  0.42 % of the step, 0.0115°/m per axis). Optionally (``vio_sigma_m``) the VIO-placed frames'
-  positions are priors too (off by default: they are functions of the anchors and the VIO).
+  The VIO σ are the importer's step errors on the synthetic drives (bench/bench_refine.py). Optionally
+  (``vio_sigma_m``) the VIO-placed frames' positions are priors too (off by default: they are functions
+  of the anchors and the VIO).
 * ``fixed`` holds the GNSS anchor frames constant and refines the VIO-placed frames and the points
-  (anchors keep their GNSS noise and pass it on: ×1.1–1.8 the importer's error on the synthetic places).
+  (anchors keep their GNSS noise and pass it on to the frames placed from them).
 * ``aligned``: free BA (gauge held), then one similarity fitted to all anchor positions.
 * ``auto`` (default): ``priors`` with ≥ 3 anchors, else ``fixed``.
 
-``upsample`` 2 (SIFT on ×2 resized images: 4× the keypoints at 200×100, 5× the extraction + matching
-time) helps some small places and not others (bench/RESULTS_refine.md); off by default.
+``upsample`` 2 (SIFT on ×2 resized images: more keypoints for more extraction and matching time) helps
+some small places and not others (bench/RESULTS_refine.md); off by default.
 
 The paper matched with SuperPoint + SuperGlue and refined featuremetrically (PixSfM); neither is
 available offline, so this is SIFT (or R2D2) + reprojection-error BA.
@@ -79,8 +79,8 @@ class MapConfig:
     anchors: str = "auto"  # 'auto' | 'priors' | 'fixed' | 'aligned' (see the module docstring)
     gnss_sigma_m: float = 0.03  # GNSS position noise per axis, for --anchors priors
     gnss_sigma_deg: float = 0.15  # GNSS orientation noise per axis
-    vio_rel_sigma: float = 0.0042  # VIO step translation σ per axis, as a fraction of the step (measured)
-    vio_rel_sigma_deg_per_m: float = 0.0115  # VIO step rotation σ per axis per metre (measured)
+    vio_rel_sigma: float = 0.0042  # VIO step translation σ per axis, as a fraction of the step (bench/bench_refine.py)
+    vio_rel_sigma_deg_per_m: float = 0.0115  # VIO step rotation σ per axis per metre (bench/bench_refine.py)
     vio_sigma_m: float | None = None  # priors: the VIO-placed frames' importer positions, σ per axis (None: none)
     keypoint_sigma_px: float = 0.3  # keypoint noise per axis (SIFT at the truth, synthetic): weighs reprojection vs priors
     upsample: float = 1.0  # images resized by this before extraction
@@ -241,7 +241,7 @@ def main(bags: list[Path], out: Path, pairs_too: bool = False, gnss_only: bool =
          overwrite: bool = False) -> Path:
     cfg = cfg or MapConfig()
     out = Path(out)
-    check_output_path(out, overwrite)
+    check_output_path(out, overwrite, "refine-map")
     if cfg.anchors not in ("auto", "aligned", "fixed", "priors"):
         raise InputError(f"--anchors must be auto, priors, fixed or aligned, not {cfg.anchors!r}")
     if not (min(cfg.gnss_sigma_m, cfg.gnss_sigma_deg, cfg.vio_rel_sigma, cfg.vio_rel_sigma_deg_per_m,
@@ -260,7 +260,7 @@ def main(bags: list[Path], out: Path, pairs_too: bool = False, gnss_only: bool =
     logger.info("%d pairs, %d verified (rejected: %s)", len(pairs), len(verified), rejected)
     groups = [("joint", trajs)] + ([(f"pairs/{a.traj}__{b.traj}", [a, b]) for a, b in itertools.combinations(trajs, 2)]
                                    if pairs_too else [])
-    with atomic_path(out) as tmp:
+    with atomic_path(out, "refine-map") as tmp:
         for sub, group in groups:
             fr = Frames.of(group)
             names = set(fr.names)

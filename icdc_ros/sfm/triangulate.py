@@ -132,14 +132,6 @@ def poses_of(rec: pycolmap.Reconstruction, n: int) -> np.ndarray:
     return np.stack(out)
 
 
-def points_and_tracks(rec: pycolmap.Reconstruction) -> tuple[np.ndarray, list[np.ndarray]]:
-    pts, trs = [], []
-    for _, p in rec.points3D.items():
-        pts.append(np.asarray(p.xyz))
-        trs.append(np.array([[e.image_id - 1, e.point2D_idx] for e in p.track.elements], np.int64))
-    return np.array(pts).reshape(-1, 3), trs
-
-
 @dataclass
 class BAStats:
     initial_cost: float

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from icdc_ros.data.compressed import add_compressed_argument
 from icdc_ros.data.synth.domains import DOMAINS, PRESETS, Domain, Preset
 from icdc_ros.data.synth.render import Renderer
 from icdc_ros.data.synth.scene import Place, build_place
@@ -145,21 +146,26 @@ def write_recording(rec: Path, tr: TrajectoryTruth, renderer: Renderer, cam: Pin
 
 
 def generate(out: Path, preset: Preset, seed: int = 0, overwrite: bool = False, bags: bool = True,
-             device: str = "cpu", supersample: int | None = None) -> Path:
+             device: str = "cpu", supersample: int | None = None, compressed: str | None = None,
+             jpeg_quality: int | None = None) -> Path:
     """Generate every place and trajectory of ``preset`` under ``out`` (atomically: the directory
-    appears complete or not at all). Returns ``out``."""
+    appears complete or not at all). Returns ``out``. ``compressed`` ('png' or 'jpeg') writes the
+    bags' camera images as CompressedImage (the recordings and every random draw stay the same)."""
     out = Path(out)
-    check_output_path(out, overwrite)
+    check_output_path(out, overwrite, "synth")
     import_recording = None
     if bags:
         try:
             from icdc_ros.data.importer import import_recording
         except ImportError as exc:
             raise InputError(f"the 4Seasons importer is not available ({exc}); pass --no-bags") from exc
+    codec = {} if compressed is None else {"compressed": compressed}
+    if compressed is not None and jpeg_quality is not None:
+        codec["jpeg_quality"] = jpeg_quality
     ss = supersample if supersample is not None else (2 if preset.width <= 200 else 1)
     cam = camera_of(preset)
     t0 = time.perf_counter()
-    with atomic_path(out) as tmp:
+    with atomic_path(out, "synth") as tmp:
         calib = tmp / "recordings" / "calibration"
         write_calibration(calib, cam, preset.baseline_m)
         for pidx, spec in enumerate(preset.places):
@@ -173,7 +179,8 @@ def generate(out: Path, preset: Preset, seed: int = 0, overwrite: bool = False, 
                 logger.info("%s: %d frames, %.0f m, %d GNSS anchors", tr.name, len(tr.drive.stamps_ns),
                             tr.drive.distance_m, len(tr.gnss_idx))
                 if import_recording is not None:
-                    import_recording(rec, calib, tmp / "bags" / spec.name / tr.name, name=tr.name, domain=tr.labels)
+                    import_recording(rec, calib, tmp / "bags" / spec.name / tr.name, name=tr.name, domain=tr.labels,
+                                     **codec)
     logger.info("wrote %s in %.1f s", out, time.perf_counter() - t0)
     return out
 
@@ -188,10 +195,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "byte-identical output holds per device")
     parser.add_argument("--supersample", type=int, default=None,
                         help="rays per pixel side for the images (default 2 up to 200 px width, else 1)")
+    add_compressed_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         raise InputError(f"--device {args.device}: CUDA is not available")
-    generate(args.out, PRESETS[args.preset], args.seed, args.overwrite, not args.no_bags, args.device, args.supersample)
+    if args.compressed and args.no_bags:
+        raise InputError("--compressed applies to the bags; it cannot go with --no-bags")
+    generate(args.out, PRESETS[args.preset], args.seed, args.overwrite, not args.no_bags, args.device, args.supersample,
+             args.compressed, args.jpeg_quality)
     return 0

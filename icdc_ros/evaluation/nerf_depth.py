@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 
 from icdc_ros.data import bagio
+from icdc_ros.evaluation.truth_map import truth_depths
+from icdc_ros.nerf.config import threads_from_env
 from icdc_ros.nerf.render import bag_frames, load_renderer
-from icdc_ros.nerf.train import threads_from_env
-from icdc_ros.nerf.testmap import truth_depths
 from icdc_ros.utils import InputError, atomic_path, atomic_write_text, check_output_path, logger
 
 RANGES_M = (20.0, 40.0)
@@ -156,7 +156,7 @@ def evaluate(nerf_dir: Path, bag: Path, out: Path, frames: str = "held-out", max
               "pose_error": pose_errors({n: at[n] for n, _, _ in todo}, gt), "summary": summary,
               "per_frame": per_frame, "targets": {"le20m_median_abs_m": 0.10, "le20m_within_15cm": 0.80,
                                                   "le20m_coverage": 0.95, "le40m_median_rel": 0.02}}
-    with atomic_path(out) as tmp:
+    with atomic_path(out, "eval-depth") as tmp:
         tmp.mkdir(parents=True)
         atomic_write_text(tmp / "report.json", json.dumps(report, indent=1))
         atomic_write_text(tmp / "report.md", markdown(report))
@@ -218,7 +218,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     threads_from_env()
-    check_output_path(args.out, args.overwrite)
+    check_output_path(args.out, args.overwrite, "eval-depth")
     rep = evaluate(args.nerf, args.bag, args.out, args.frames, poses=args.poses)
     a = rep["summary"]["all"]
     logger.info("%s: ≤20 m median abs %.3f m, within 15 cm %.1f %%, coverage %.1f %%; ≤40 m median rel %.2f %% → %s",

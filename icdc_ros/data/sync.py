@@ -1,8 +1,8 @@
 """A small time synchronizer keyed by header stamp (message_filters is not available).
 
-Pure Python (no rclpy), so nodes and tests share it. Feed it ``add(slot, stamp_ns, msg)`` from each
-subscription callback; when every slot holds a message for the same instant it calls
-``callback(stamp_ns, {slot: msg})`` once (in stamp order of the completing messages).
+Pure Python (no rclpy), so nodes, their library twins and tests share it. Feed it
+``add(slot, stamp_ns, msg)`` from each subscription callback; when every slot holds a message for the
+same instant it calls ``callback(stamp_ns, {slot: msg})`` once (in stamp order of the completing messages).
 
 - exact (``slop_ns = 0``): all stamps equal (image + camera_info + pose of one frame);
 - approximate (``slop_ns > 0``): for the newest message, the nearest message of every other slot

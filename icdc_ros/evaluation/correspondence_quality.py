@@ -1,4 +1,4 @@
-"""Quality of correspondence sources against the synthetic oracle (issue 6 "Quality"), and a small
+"""Quality of correspondence sources against the synthetic oracle, and a small
 analytic street scene (ray-cast, independent of the code under test) for benchmarks and the
 forward-motion demonstration.
 
@@ -12,6 +12,7 @@ oracle's (true depth, default α, β).
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from icdc_ros.correspondence.dense import dense_correspondences
 from icdc_ros.geometry.camera import PinholeCamera
@@ -54,7 +55,7 @@ def street_depth(cam: PinholeCamera, T_w_c: np.ndarray) -> np.ndarray:
 def true_targets(depth_i, depth_j, K_i, K_j, T_w_i, T_w_j) -> np.ndarray:
     """H×W×2 true targets in J of I's pixels (NaN where occluded or out of view), from true depth/poses."""
     return dense_correspondences(depth_i, depth_j, K_i, K_j, T_w_i, T_w_j, alpha_px=0.5, beta_m=0.05,
-                                 dtype=__import__("torch").float64).aflow
+                                 dtype=torch.float64).aflow
 
 
 def score_matches(matches: np.ndarray, truth_aflow: np.ndarray) -> dict:
@@ -74,8 +75,6 @@ def score_matches(matches: np.ndarray, truth_aflow: np.ndarray) -> dict:
 def quality_table(pairs, sources: dict, alphas_betas=((2.0, 0.15),)) -> list[dict]:
     """Rows (source, α, β, precision, density, density vs oracle) over ``pairs`` of (frame_i, frame_j)
     Frames with true depth (``.depth``) and true poses; ``sources``: name → DenseDepthSource-like factory(α, β)."""
-    import torch
-
     rows = []
     truths = {}
     for fi, fj in pairs:
@@ -99,5 +98,4 @@ def quality_table(pairs, sources: dict, alphas_betas=((2.0, 0.15),)) -> list[dic
             k = max(tot["kept"], 1)
             rows.append(dict(source=name, alpha_px=a, beta_m=b, within_1px=tot["w1"] / k, within_2px=tot["w2"] / k,
                              density=tot["kept"] / tot["pixels"], rel_density=tot["kept"] / max(tot["oracle"], 1)))
-    del torch
     return rows

@@ -1,0 +1,194 @@
+"""Kill-and-resume benchmark (issue 24): SIGKILL ``icdc train-nerf``, ``train-extractor``, ``refine-map`` and
+``correspondences`` at many seeded random points over their whole run, on inputs larger than the tests'.
+
+    .venv/bin/python bench/bench_faults.py [--kills 4] [--seed 0] [--out bench/RESULTS_faults.md]
+
+Per verb: one uninterrupted reference run (a subprocess, timed: its duration T bounds the kill points),
+then ``--kills`` runs each killed ``uniform(0, T)`` after its start (imports, reading, training, writing
+all get hit), each followed by the check of every path another stage reads (test/test_kill_resume.py's
+checks: absent or whole) and by a resume (the training verbs: the same command, ``--resume`` for
+train-extractor) or a re-run (``--overwrite``) that must complete; a training verb's resumed weights are
+compared bit for bit with the reference's.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "test"))
+import test_kill_resume as kr  # noqa: E402  (the kill helper and the output checks)
+
+from icdc_ros.utils import cpu_model, load_weights_only  # noqa: E402
+
+BAGS = [REPO / "bags" / "P1" / "P1_sunny", REPO / "bags" / "P1" / "P1_dusk"]
+
+
+def icdc(args: list[str], log: Path, timeout_s: float = 300) -> float:
+    """Run ``icdc ARGS`` to completion (a subprocess, one torch thread); returns its wall time."""
+    t0 = time.monotonic()
+    with open(log, "w") as f:
+        proc = subprocess.run([sys.executable, "-m", "icdc_ros", *args], stdout=f, stderr=subprocess.STDOUT,
+                              env=dict(os.environ, OMP_NUM_THREADS="1", ICDC_TORCH_THREADS="1",
+                                       PYTHONPATH=str(REPO)), cwd=REPO, timeout=timeout_s)
+    if proc.returncode != 0:
+        raise RuntimeError(f"icdc {' '.join(args)} failed (rc {proc.returncode}):\n" + log.read_text()[-2000:])
+    return time.monotonic() - t0
+
+
+def equal_tensors(a: dict, b: dict) -> bool:
+    return sorted(a) == sorted(b) and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def verb_runs(verb: str, work: Path) -> tuple[list[str], callable, callable, callable]:
+    """(command for output OUT, check after a kill, resume/re-run command, compare with the reference)."""
+    if verb == "train-nerf":
+        config = work / "nerf.json"
+        config.write_text(json.dumps({**kr.TINY_NERF, "checkpoint_every_s": 0.5}))
+        from icdc_ros.evaluation.truth_map import write_truth_map
+
+        write_truth_map([BAGS[0]], work / "map", per_frame=400)
+
+        def cmd(out):
+            return ["train-nerf", "--bags", str(BAGS[0]), "--map", str(work / "map"), "--out", str(out),
+                    "--steps", "150", "--config", str(config)]
+
+        def check(out):
+            for t in out.iterdir() if out.exists() else []:
+                kr.check_nerf_dir(t)
+
+        def same(out, ref):
+            blocks = sorted(p.relative_to(ref) for p in ref.glob("*/block_*.pt"))
+            if not blocks or sorted(p.relative_to(out) for p in out.glob("*/block_*.pt")) != blocks:
+                return False
+            return all(equal_tensors(load_weights_only(out / b, "resumed")["field"],
+                                     load_weights_only(ref / b, "reference")["field"]) for b in blocks)
+        return cmd, check, cmd, same
+    if verb == "train-extractor":
+        from icdc_ros.correspondence.generate import generate_dataset
+
+        generate_dataset(BAGS, "homography", work / "homography")
+
+        def cmd(out):
+            return kr.extractor_args(work / "homography", out, steps=30, crop=48)
+
+        def check(out):
+            if out.exists():
+                kr.check_checkpoints(out)
+
+        def same(out, ref):
+            a, b = load_weights_only(out / "latest.pt", "resumed"), load_weights_only(ref / "latest.pt", "reference")
+            return a["step"] == b["step"] and equal_tensors(a["state_dict"], b["state_dict"])
+        return cmd, check, lambda out: cmd(out) + ["--resume"], same
+    if verb == "refine-map":
+        def cmd(out):
+            return ["refine-map", "--bags", *map(str, BAGS), "--out", str(out)]
+
+        def check(out):
+            if out.exists():
+                kr.check_map(out)
+        return cmd, check, lambda out: cmd(out) + ["--overwrite"], None
+    if verb == "correspondences":
+        def cmd(out):
+            return ["correspondences", "--bags", *map(str, BAGS), "--source", "truth", "--out", str(out)]
+
+        def check(out):
+            if out.exists():
+                kr.check_dataset(out)
+        return cmd, check, lambda out: cmd(out) + ["--overwrite"], None
+    raise ValueError(verb)
+
+
+def stale_temporaries(out: Path) -> list[Path]:
+    """Hidden temporaries beside ``out`` (atomic_path's) or inside it (atomic writes'), after a resume."""
+    inside = [p for p in out.rglob(".*") if p.name != ".icdc_output"] if out.is_dir() else []
+    return [*out.parent.glob(f".{out.name}.*"), *inside]
+
+
+def bench_verb(verb: str, kills: int, seed: int, work: Path) -> dict:
+    work.mkdir(parents=True)
+    cmd, check, resume, same = verb_runs(verb, work)
+    ref = work / "ref"
+    duration = icdc(cmd(ref), work / "ref.log")
+    rng = np.random.default_rng([seed, sum(map(ord, verb))])
+    row = dict(verb=verb, reference_s=duration, kills=kills, mid_run=0, clean=0, completed=0, equal=0,
+               stale_temporaries=0)
+    for k in range(kills):
+        out = work / f"run{k}"
+        running = kr.kill_during(cmd(out), lambda: True, float(rng.uniform(0, duration)), work / f"kill{k}.log",
+                                 timeout_s=300)
+        row["mid_run"] += running
+        try:
+            check(out)
+            row["clean"] += 1
+        except Exception as exc:  # noqa: BLE001  (counted and reported)
+            print(f"{verb} kill {k}: output not clean: {exc}", file=sys.stderr)
+        try:
+            icdc(resume(out), work / f"resume{k}.log")
+            check(out)
+            row["stale_temporaries"] += len(stale_temporaries(out))
+            row["completed"] += 1
+            if same is not None and same(out, ref):
+                row["equal"] += 1
+        except Exception as exc:  # noqa: BLE001
+            print(f"{verb} kill {k}: resume failed: {exc}", file=sys.stderr)
+        shutil.rmtree(out, ignore_errors=True)
+    if same is None:
+        row["equal"] = None
+    return row
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--kills", type=int, default=4, help="kills per verb")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--verbs", default="train-nerf,train-extractor,refine-map,correspondences")
+    ap.add_argument("--out", type=Path, default=REPO / "bench" / "RESULTS_faults.md")
+    args = ap.parse_args()
+    t0 = time.monotonic()
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="bench_faults_") as tmp:
+        for verb in args.verbs.split(","):
+            rows.append(bench_verb(verb, args.kills, args.seed, Path(tmp) / verb))
+            print(rows[-1], flush=True)
+    lines = ["# Kill and resume (bench/bench_faults.py)", "",
+             f"Command: `.venv/bin/python bench/bench_faults.py --kills {args.kills} --seed {args.seed}`; "
+             f"{cpu_model()}, one torch thread per process, on a CPU shared with other jobs; "
+             f"{datetime.date.today().isoformat()}; {time.monotonic() - t0:.0f} s in all.", "",
+             "Each kill is a SIGKILL `uniform(0, T)` after the start of the verb's subprocess (T: the uninterrupted "
+             "reference run's wall time). *Mid-run*: the process was still running when the signal went. *Clean*: "
+             "afterwards every path another stage reads is absent or whole (test/test_kill_resume.py's checks). "
+             "*Completed*: the resume (training verbs: the same command; train-extractor with `--resume`) or the "
+             "re-run (`--overwrite`) finished and its output is whole. *Resumed = uninterrupted*: the weights equal "
+             "the reference run's bit for bit (`--steps` budgets). *Stale temporaries*: hidden "
+             "temporaries the killed runs left beside the output (`atomic_path`'s `.OUT.tmp-*`) or in it, still "
+             "there after the resume or re-run (see docs/reliability.md).", "",
+             "| verb | input | T (s) | kills | mid-run | clean outputs | completed | resumed = uninterrupted | "
+             "stale temporaries |", "|---|---|---|---|---|---|---|---|---|"]
+    inputs = {"train-nerf": "P1_sunny, tiny NeRF, 150 steps, checkpoint every 0.5 s",
+              "train-extractor": "homography pairs of P1_sunny + P1_dusk, SiLK ×0.25, crop 48, 30 steps, "
+                                 "checkpoint every 2",
+              "refine-map": "P1_sunny + P1_dusk (2 × 50 frames)",
+              "correspondences": "P1_sunny + P1_dusk, truth source"}
+    for r in rows:
+        eq = "n/a (no training state)" if r["equal"] is None else f"{r['equal']}/{r['kills']}"
+        lines.append(f"| {r['verb']} | {inputs[r['verb']]} | {r['reference_s']:.1f} | {r['kills']} | {r['mid_run']} | "
+                     f"{r['clean']}/{r['kills']} | {r['completed']}/{r['kills']} | {eq} | {r['stale_temporaries']} |")
+    args.out.write_text("\n".join(lines) + "\n")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,78 @@
+"""The ``icdc experiment`` verb's arguments and its run (``add_arguments``/``run``, icdc_ros/cli.py)."""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from icdc_ros.experiment.config import METHODS, ExperimentConfig
+from icdc_ros.experiment.orchestrate import Experiment
+from icdc_ros.features.weights import WEIGHTS_HELP
+from icdc_ros.utils import InputError, check_output_path, logger, write_output_marker
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    d = ExperimentConfig()
+    p.add_argument("--bags", nargs="+", type=Path, required=True, help="bag folders (every bag below them)")
+    p.add_argument("--out", type=Path, required=True, help="run directory")
+    p.add_argument("--methods", nargs="+", default=list(d.methods), help=f"of {', '.join(METHODS)}")
+    p.add_argument("--seeds", type=int, default=d.seeds)
+    p.add_argument("--test-place", default=None, help="held-out place (default: the last one)")
+    p.add_argument("--r2d2-weights", default=None, help=WEIGHTS_HELP)
+    p.add_argument("--nerf", default=None, help="NeRF root ROOT/<place>/<traj>/ (default: <bags>/nerf when present)")
+    p.add_argument("--nerf-minutes", type=float, default=d.nerf_minutes)
+    p.add_argument("--nerf-config", default="", help="JSON NerfConfig overrides for blocks trained here")
+    p.add_argument("--render-scale", type=float, default=d.render_scale)
+    p.add_argument("--r2d2-steps", type=int, default=d.r2d2_steps)
+    p.add_argument("--silk-steps", type=int, default=d.silk_steps)
+    p.add_argument("--batch", type=int, default=None)
+    p.add_argument("--crop", type=int, default=None)
+    p.add_argument("--max-keypoints", type=int, default=d.max_keypoints)
+    p.add_argument("--r2d2-options", default=json.dumps(d.r2d2_options), help="JSON R2D2 pyramid options")
+    p.add_argument("--bench-poses", default=d.bench_poses, choices=("auto", "truth", "map"))
+    p.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out (finished stages are kept)")
+    p.add_argument("--overwrite", action="store_true", help="start afresh in an existing --out")
+
+
+def run(args: argparse.Namespace) -> int:
+    import shutil
+
+    from icdc_ros.data.player import find_bags
+
+    bags, errors = find_bags(args.bags)
+    if errors or not bags:
+        raise InputError("; ".join(errors) or f"no bags in {args.bags}")
+    if args.seeds < 1:
+        raise InputError("--seeds must be >= 1")
+    try:
+        r2d2_options = json.loads(args.r2d2_options) if args.r2d2_options else {}
+        nerf_config = json.loads(args.nerf_config) if args.nerf_config else {}
+    except json.JSONDecodeError as exc:
+        raise InputError(f"--r2d2-options / --nerf-config is not JSON: {exc}") from exc
+    out = Path(args.out)
+    if out.exists() and not args.resume:
+        if not args.overwrite:
+            raise InputError(f"output {out} exists; pass --resume to continue it or --overwrite to start afresh")
+        check_output_path(out, True, "experiment")  # only a run directory we wrote
+        shutil.rmtree(out)
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    cfg = ExperimentConfig(methods=tuple(args.methods), seeds=args.seeds, test_place=args.test_place,
+                           r2d2_weights=args.r2d2_weights, nerf_root=args.nerf, nerf_minutes=args.nerf_minutes,
+                           nerf_config=nerf_config,
+                           render_scale=args.render_scale, r2d2_steps=args.r2d2_steps, silk_steps=args.silk_steps,
+                           batch=args.batch, crop=args.crop, max_keypoints=args.max_keypoints,
+                           r2d2_options=r2d2_options, bench_poses=args.bench_poses, threads=args.threads)
+    root = Path(args.bags[0]) if len(args.bags) == 1 and Path(args.bags[0]).is_dir() else None
+    out.mkdir(parents=True, exist_ok=True)
+    write_output_marker(out, "experiment")
+    exp = Experiment(bags, out, cfg, root)
+    report = exp.run()
+    logger.info("experiment → %s/report.md (%.0f s)", out, report["elapsed_s"])
+    if "r2d2_default" in cfg.methods and "r2d2_default" in exp.unavailable:
+        logger.error("r2d2_default could not run: %s", exp.unavailable["r2d2_default"])
+        return 1
+    return 0

@@ -1,0 +1,46 @@
+"""The experiment's methods (family, training source) and its configuration."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+FAMILY_DEFAULT = {"r2d2": "r2d2_default", "silk": "silk_homography"}
+
+
+@dataclass(frozen=True)
+class Method:
+    family: str            # r2d2 | silk
+    source: str | None     # training correspondences (None: not trained)
+    note: str
+
+
+METHODS: dict[str, Method] = {
+    "r2d2_default": Method("r2d2", None, "official r2d2_WASF_N16 weights"),
+    "r2d2_homography": Method("r2d2", "homography", "fine-tuned on random homographies of the training images"),
+    "r2d2_sparse": Method("r2d2", "sparse", "fine-tuned on sparse-map correspondences (refined SfM points)"),
+    "r2d2_icdc": Method("r2d2", "icdc", "fine-tuned on iCDC correspondences (NeRF depth)"),
+    "r2d2_oracle": Method("r2d2", "oracle", "fine-tuned on true-depth correspondences (upper reference)"),
+    "silk_homography": Method("silk", "homography", "SiLK from scratch on random homographies"),
+    "silk_icdc": Method("silk", "icdc", "SiLK from scratch on iCDC correspondences"),
+}
+UNAVAILABLE = {"superpoint": "SuperPoint (the paper's lower bound): no weights reachable offline"}
+
+
+@dataclass
+class ExperimentConfig:
+    methods: tuple[str, ...] = tuple(METHODS)
+    seeds: int = 3
+    test_place: str | None = None          # default: the last place in sorted order
+    r2d2_weights: str | None = None        # default: registry.R2D2_DEFAULT_WEIGHTS
+    nerf_root: str | None = None           # ROOT/<place>/<traj>/blocks.json; None: <bags>/nerf when present
+    nerf_minutes: float = 2.0              # per block, when the NeRFs are trained here
+    nerf_config: dict = field(default_factory=dict)  # NerfConfig overrides for blocks trained here
+    render_scale: float = 0.25             # NeRF depth scale for correspondences (CPU)
+    r2d2_steps: int = 30                   # fine-tuning steps per run (CPU budget: README "The experiment")
+    silk_steps: int = 30
+    batch: int | None = None               # None: the trainer's device default
+    crop: int | None = None
+    lr: float = 1e-4
+    max_keypoints: int = 1024
+    r2d2_options: dict = field(default_factory=lambda: {"min_size": 64})  # pyramid on 200-px images
+    bench_poses: str = "auto"              # truth | map | auto (truth when the bags have it)
+    threads: int = 0                       # torch intra-op threads (0: leave as is)

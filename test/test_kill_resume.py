@@ -1,0 +1,209 @@
+"""SIGKILL at a seeded random point of ``icdc train-nerf``, ``train-extractor``, ``refine-map`` and
+``correspondences`` (each a subprocess on a tiny input): afterwards every path another stage reads is
+absent or complete, and resuming (the training verbs) or re-running completes; resumed training ends on
+the weights of an uninterrupted run, bit for bit (``--steps`` budgets). The kill lands a seeded random
+delay after a sign that the verb is in the middle of its work (its first checkpoint, its temporary
+output directory, its first pair); ``ICDC_KILL_SEED`` picks another draw. bench/bench_faults.py runs
+many seeds on the same helpers."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import pytest
+import torch
+
+from icdc_ros.cli import main as cli
+from icdc_ros.utils import load_weights_only
+
+REPO = Path(__file__).resolve().parents[1]
+BAG = REPO / "bags" / "P1" / "P1_sunny"
+SEED = int(os.environ.get("ICDC_KILL_SEED", "0"))
+TINY_NERF = dict(hash_levels=6, hash_log2_size=10, hidden=16, grid_resolution=16, rays_per_step=256,
+                 depth_rays_per_step=128, n_candidates=32, n_fine=16, check_every=20, max_tries=1,
+                 keypoint_error_threshold_m=50.0, checkpoint_every_s=0.0)  # a checkpoint after every step
+pytestmark = [pytest.mark.timeout(120), pytest.mark.usefixtures("one_torch_thread")]
+
+
+def kill_during(args: list[str], started: Callable[[], bool], delay_s: float, log: Path,
+                timeout_s: float = 60.0) -> bool:
+    """Run ``icdc ARGS`` as a subprocess, SIGKILL it ``delay_s`` after ``started()`` first holds; returns
+    whether it was still running when the signal went (False: it had finished before)."""
+    env = dict(os.environ, OMP_NUM_THREADS="1", ICDC_TORCH_THREADS="1", PYTHONPATH=str(REPO))
+    with open(log, "w") as f:
+        proc = subprocess.Popen([sys.executable, "-m", "icdc_ros", *args], stdout=f, stderr=subprocess.STDOUT,
+                                env=env, cwd=REPO)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while not started():
+            assert proc.poll() is None, f"icdc {args[0]} ended (rc {proc.returncode}) before the kill point:\n" \
+                                        + log.read_text()[-2000:]
+            assert time.monotonic() < deadline, f"icdc {args[0]}: no kill point within {timeout_s} s"
+            time.sleep(0.005)
+        time.sleep(delay_s)
+        running = proc.poll() is None
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    return running
+
+
+def kill_delay(verb: str, window_s: float, seed: int = SEED) -> float:
+    """A seeded random delay in [0, window_s), one stream per verb."""
+    return float(np.random.default_rng([seed, sum(map(ord, verb))]).uniform(0, window_s))
+
+
+def temporaries(directory: Path) -> list[str]:
+    return sorted(p.name for p in Path(directory).glob(".*") if p.name != ".icdc_output")
+
+
+def assert_tensors_equal(a: dict, b: dict) -> None:
+    assert sorted(a) == sorted(b)
+    differ = [k for k in a if not torch.equal(a[k], b[k])]
+    assert differ == [], differ
+
+
+# --- checks of what another stage reads ---------------------------------------------------------------
+
+def check_nerf_dir(traj_dir: Path) -> None:
+    """Every file a reader (render-depth, eval, a resume) opens is whole."""
+    for p in traj_dir.iterdir():
+        if p.name.startswith("."):
+            continue  # a writer's temporary: no reader looks at it
+        if p.suffix == ".json":
+            json.loads(p.read_text())
+        else:
+            assert p.suffix == ".pt", p
+            assert isinstance(load_weights_only(p, "NeRF file"), dict)
+
+
+def check_checkpoints(ckpt_dir: Path) -> list[int]:
+    steps = []
+    for p in sorted(ckpt_dir.glob("*.pt")):
+        ck = load_weights_only(p, "checkpoint")
+        assert "state_dict" in ck and "optimizer" in ck
+        steps.append(int(ck["step"]))
+    return steps
+
+
+def check_map(out: Path) -> None:
+    import pycolmap
+
+    from icdc_ros.data.poses_io import read_poses_txt
+
+    rec = pycolmap.Reconstruction(str(out / "joint" / "model"))
+    assert len(read_poses_txt(out / "joint" / "poses.txt")) == rec.num_reg_images() > 0
+    json.loads((out / "joint" / "report.json").read_text())
+
+
+def check_dataset(out: Path) -> int:
+    from icdc_ros.features.dataset import CorrespondenceDataset
+
+    ds = CorrespondenceDataset([out])
+    assert all(ds.load(i) is not None for i in range(len(ds))) and not ds.skipped
+    assert json.loads((out / "report.json").read_text())["pairs"] == len(ds)
+    return len(ds)
+
+
+# --- the verbs -------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def truth_map(tmp_path_factory) -> Path:
+    from icdc_ros.evaluation.truth_map import write_truth_map
+
+    out = tmp_path_factory.mktemp("map") / "map"
+    write_truth_map([BAG], out, per_frame=200)
+    return out
+
+
+@pytest.fixture(scope="module")
+def homography_data(tmp_path_factory) -> Path:
+    from icdc_ros.correspondence.generate import generate_dataset
+
+    out = tmp_path_factory.mktemp("data") / "homography"
+    generate_dataset([BAG], "homography", out)
+    return out
+
+
+def nerf_args(map_dir: Path, out: Path, config: Path) -> list[str]:
+    return ["train-nerf", "--bags", str(BAG), "--map", str(map_dir), "--out", str(out), "--steps", "40",
+            "--config", str(config), "--shard", "0/2"]
+
+
+def test_train_nerf_killed_resumes_to_the_uninterrupted_weights(truth_map, tmp_path):
+    config = tmp_path / "tiny.json"
+    config.write_text(json.dumps(TINY_NERF))
+    killed = tmp_path / "killed"
+    ckpt = killed / BAG.name / "block_000.ckpt.pt"
+    assert kill_during(nerf_args(truth_map, killed, config), ckpt.exists, kill_delay("train-nerf", 0.4),
+                       tmp_path / "log")
+    check_nerf_dir(killed / BAG.name)
+    assert not (killed / BAG.name / "block_000.pt").exists()  # killed before the block was done
+    assert cli(nerf_args(truth_map, killed, config)) == 0     # resumes from the checkpoint
+    assert cli(nerf_args(truth_map, tmp_path / "whole", config)) == 0
+    done = killed / BAG.name
+    assert not ckpt.exists() and not [t for t in temporaries(done) if t.startswith(".block_000")]
+    assert json.loads((done / "block_000.json").read_text())["steps"] == 40
+    a = load_weights_only(done / "block_000.pt", "resumed")
+    b = load_weights_only(tmp_path / "whole" / BAG.name / "block_000.pt", "uninterrupted")
+    assert_tensors_equal(a["field"], b["field"])
+    assert torch.equal(a["occupancy"], b["occupancy"])
+
+
+def extractor_args(data: Path, out: Path, steps: int = 8, crop: int = 32) -> list[str]:
+    return ["train-extractor", "--data", str(data), "--extractor", "silk", "--silk-width", "0.25", "--crop", str(crop),
+            "--batch", "1", "--steps", str(steps), "--checkpoint-every", "2", "--held-out", "0",
+            "--val-every", "1000000", "--device", "cpu", "--precision", "fp32", "--threads", "1", "--out", str(out)]
+
+
+def test_train_extractor_killed_resumes_to_the_uninterrupted_weights(homography_data, tmp_path):
+    killed = tmp_path / "killed"
+    assert kill_during(extractor_args(homography_data, killed), (killed / "latest.pt").exists,
+                       kill_delay("train-extractor", 0.3), tmp_path / "log")
+    steps = check_checkpoints(killed)
+    assert steps and max(steps) < 8
+    assert cli(extractor_args(homography_data, killed) + ["--resume"]) == 0
+    assert cli(extractor_args(homography_data, tmp_path / "whole")) == 0
+    assert temporaries(killed) == []
+    a = load_weights_only(killed / "latest.pt", "resumed")
+    b = load_weights_only(tmp_path / "whole" / "latest.pt", "uninterrupted")
+    assert a["step"] == b["step"] == 8
+    assert_tensors_equal(a["state_dict"], b["state_dict"])
+
+
+def tmp_sibling(out: Path) -> Callable[[], bool]:
+    """True once ``atomic_path``'s temporary sibling of ``out`` exists (the verb is writing)."""
+    return lambda: any(out.parent.glob(f".{out.name}.tmp-*"))
+
+
+def test_refine_map_killed_while_writing_leaves_no_partial_map(tmp_path):
+    out = tmp_path / "map"
+    args = ["refine-map", "--bags", str(BAG), "--out", str(out)]
+    running = kill_during(args, tmp_sibling(out), kill_delay("refine-map", 0.1), tmp_path / "log")
+    if running:
+        assert not out.exists()  # the map appears whole, by one rename, or not at all
+    else:
+        check_map(out)
+    assert cli(args + ["--overwrite"]) == 0  # a killed run's leftovers do not block a re-run
+    check_map(out)
+
+
+def test_correspondences_killed_mid_dataset_leaves_no_partial_dataset(tmp_path):
+    out = tmp_path / "data"
+    args = ["correspondences", "--bags", str(BAG), "--source", "truth", "--out", str(out)]
+
+    def writing() -> bool:
+        return any(m.stat().st_size > 0 for m in tmp_path.glob(".data.tmp-*/manifest.jsonl"))
+
+    assert kill_during(args, writing, kill_delay("correspondences", 0.3), tmp_path / "log")
+    assert not out.exists()
+    assert [t for t in temporaries(tmp_path) if t.startswith(".data.tmp-")]  # the killed run's (see docs)
+    assert cli(args) == 0  # no --overwrite needed: the dataset was never there
+    assert check_dataset(out) > 10
