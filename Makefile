@@ -28,8 +28,9 @@ $(STAMP): requirements.txt setup.py setup.cfg
 	$(PY) -m pip install -q --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
+# make demo VIEW=1: the Foxglove live view on ws://127.0.0.1:8765 while the online graph runs (docs/live_view.md)
 demo: $(STAMP)
-	$(PY) launch_scripts/main_job.py --bags bags --runs runs $(ARGS)
+	$(PY) launch_scripts/main_job.py --bags bags --runs runs $(if $(VIEW),--view) $(ARGS)
 
 test: $(STAMP)
 	$(PY) -m pytest -q --timeout=600 --durations=15 test

@@ -1,11 +1,13 @@
 """Kill-and-resume benchmark (issue 24): SIGKILL ``icdc train-nerf``, ``train-extractor``, ``refine-map`` and
 ``correspondences`` at many seeded random points over their whole run, on inputs larger than the tests'.
 
-    .venv/bin/python bench/bench_faults.py [--kills 4] [--seed 0] [--out bench/RESULTS_faults.md]
+    .venv/bin/python bench/bench_faults.py [--kills 3] [--seed 0] [--out bench/RESULTS_faults.md]
 
 Per verb: one uninterrupted reference run (a subprocess, timed: its duration T bounds the kill points),
-then ``--kills`` runs each killed ``uniform(0, T)`` after its start (imports, reading, training, writing
-all get hit), each followed by the check of every path another stage reads (test/test_kill_resume.py's
+then ``--kills`` killed runs: the even ones a seeded random delay after a sign that the verb is at work
+on its output (its first checkpoint, its temporary output directory, its first pair), the odd ones
+``uniform(0, T)`` after the start (start-up, reading, computing and writing all get hit); each followed
+by the check of every path another stage reads (test/test_kill_resume.py's
 checks: absent or whole) and by a resume (the training verbs: the same command, ``--resume`` for
 train-extractor) or a re-run (``--overwrite``) that must complete; a training verb's resumed weights are
 compared bit for bit with the reference's.
@@ -51,8 +53,10 @@ def equal_tensors(a: dict, b: dict) -> bool:
     return sorted(a) == sorted(b) and all(torch.equal(a[k], b[k]) for k in a)
 
 
-def verb_runs(verb: str, work: Path) -> tuple[list[str], callable, callable, callable]:
-    """(command for output OUT, check after a kill, resume/re-run command, compare with the reference)."""
+def verb_runs(verb: str, work: Path) -> tuple:
+    """(command for output OUT, check after a kill, resume/re-run command, compare with the reference or
+    None, the sign that the verb is at work on OUT, the kill window after that sign as a fraction of T or
+    in seconds)."""
     if verb == "train-nerf":
         config = work / "nerf.json"
         config.write_text(json.dumps({**kr.TINY_NERF, "checkpoint_every_s": 0.5}))
@@ -74,7 +78,7 @@ def verb_runs(verb: str, work: Path) -> tuple[list[str], callable, callable, cal
                 return False
             return all(equal_tensors(load_weights_only(out / b, "resumed")["field"],
                                      load_weights_only(ref / b, "reference")["field"]) for b in blocks)
-        return cmd, check, cmd, same
+        return cmd, check, cmd, same, lambda out: any(out.glob("*/block_*.ckpt.pt")), 0.3
     if verb == "train-extractor":
         from icdc_ros.correspondence.generate import generate_dataset
 
@@ -90,7 +94,7 @@ def verb_runs(verb: str, work: Path) -> tuple[list[str], callable, callable, cal
         def same(out, ref):
             a, b = load_weights_only(out / "latest.pt", "resumed"), load_weights_only(ref / "latest.pt", "reference")
             return a["step"] == b["step"] and equal_tensors(a["state_dict"], b["state_dict"])
-        return cmd, check, lambda out: cmd(out) + ["--resume"], same
+        return cmd, check, lambda out: cmd(out) + ["--resume"], same, lambda out: (out / "latest.pt").exists(), 0.3
     if verb == "refine-map":
         def cmd(out):
             return ["refine-map", "--bags", *map(str, BAGS), "--out", str(out)]
@@ -98,7 +102,7 @@ def verb_runs(verb: str, work: Path) -> tuple[list[str], callable, callable, cal
         def check(out):
             if out.exists():
                 kr.check_map(out)
-        return cmd, check, lambda out: cmd(out) + ["--overwrite"], None
+        return cmd, check, lambda out: cmd(out) + ["--overwrite"], None, kr.writing, "0.15 s"
     if verb == "correspondences":
         def cmd(out):
             return ["correspondences", "--bags", *map(str, BAGS), "--source", "truth", "--out", str(out)]
@@ -106,7 +110,7 @@ def verb_runs(verb: str, work: Path) -> tuple[list[str], callable, callable, cal
         def check(out):
             if out.exists():
                 kr.check_dataset(out)
-        return cmd, check, lambda out: cmd(out) + ["--overwrite"], None
+        return cmd, check, lambda out: cmd(out) + ["--overwrite"], None, kr.writing_pairs, 0.3
     raise ValueError(verb)
 
 
@@ -118,17 +122,22 @@ def stale_temporaries(out: Path) -> list[Path]:
 
 def bench_verb(verb: str, kills: int, seed: int, work: Path) -> dict:
     work.mkdir(parents=True)
-    cmd, check, resume, same = verb_runs(verb, work)
+    cmd, check, resume, same, at_work, window = verb_runs(verb, work)
     ref = work / "ref"
     duration = icdc(cmd(ref), work / "ref.log")
     rng = np.random.default_rng([seed, sum(map(ord, verb))])
-    row = dict(verb=verb, reference_s=duration, kills=kills, mid_run=0, clean=0, completed=0, equal=0,
+    row = dict(verb=verb, reference_s=duration, kills=kills, mid_run=0, begun=0, clean=0, completed=0, equal=0,
                stale_temporaries=0)
     for k in range(kills):
         out = work / f"run{k}"
-        running = kr.kill_during(cmd(out), lambda: True, float(rng.uniform(0, duration)), work / f"kill{k}.log",
-                                 timeout_s=300)
+        if k % 2 == 0:  # a kill while the verb works on its output: after the sign, within the window
+            started = lambda: at_work(out)  # noqa: E731
+            delay = rng.uniform(0, float(window[:-2]) if isinstance(window, str) else window * duration)
+        else:  # a kill anywhere in the run, start-up included
+            started, delay = (lambda: True), rng.uniform(0, duration)
+        running = kr.kill_during(cmd(out), started, float(delay), work / f"kill{k}.log", timeout_s=300)
         row["mid_run"] += running
+        row["begun"] += out.exists() or any(out.parent.glob(f".{out.name}.tmp-*"))
         try:
             check(out)
             row["clean"] += 1
@@ -151,7 +160,7 @@ def bench_verb(verb: str, kills: int, seed: int, work: Path) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--kills", type=int, default=4, help="kills per verb")
+    ap.add_argument("--kills", type=int, default=3, help="kills per verb")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--verbs", default="train-nerf,train-extractor,refine-map,correspondences")
     ap.add_argument("--out", type=Path, default=REPO / "bench" / "RESULTS_faults.md")
@@ -166,16 +175,21 @@ def main() -> int:
              f"Command: `.venv/bin/python bench/bench_faults.py --kills {args.kills} --seed {args.seed}`; "
              f"{cpu_model()}, one torch thread per process, on a CPU shared with other jobs; "
              f"{datetime.date.today().isoformat()}; {time.monotonic() - t0:.0f} s in all.", "",
-             "Each kill is a SIGKILL `uniform(0, T)` after the start of the verb's subprocess (T: the uninterrupted "
-             "reference run's wall time). *Mid-run*: the process was still running when the signal went. *Clean*: "
+             "Kills 0, 2, …: a SIGKILL a seeded random delay after a sign that the verb works on its output "
+             "(train-nerf: a block checkpoint exists, then `uniform(0, 0.3 T)`; train-extractor: `latest.pt`, "
+             "`uniform(0, 0.3 T)`; refine-map: its temporary output directory, `uniform(0, 0.15 s)`: it writes "
+             "for about 0.1 s; correspondences: the first pair listed, `uniform(0, 0.3 T)`). Kills 1, 3, …: "
+             "`uniform(0, T)` after the start of the subprocess. T: the uninterrupted reference run's wall time. "
+             "*Mid-run*: the process was still running when the signal went. *Output begun*: the output (or its "
+             "temporary sibling) existed at the kill, i.e. the kill hit the verb's work, not its start-up. *Clean*: "
              "afterwards every path another stage reads is absent or whole (test/test_kill_resume.py's checks). "
              "*Completed*: the resume (training verbs: the same command; train-extractor with `--resume`) or the "
              "re-run (`--overwrite`) finished and its output is whole. *Resumed = uninterrupted*: the weights equal "
              "the reference run's bit for bit (`--steps` budgets). *Stale temporaries*: hidden "
              "temporaries the killed runs left beside the output (`atomic_path`'s `.OUT.tmp-*`) or in it, still "
              "there after the resume or re-run (see docs/reliability.md).", "",
-             "| verb | input | T (s) | kills | mid-run | clean outputs | completed | resumed = uninterrupted | "
-             "stale temporaries |", "|---|---|---|---|---|---|---|---|---|"]
+             "| verb | input | T (s) | kills | mid-run | output begun | clean outputs | completed | "
+             "resumed = uninterrupted | stale temporaries |", "|---|---|---|---|---|---|---|---|---|---|"]
     inputs = {"train-nerf": "P1_sunny, tiny NeRF, 150 steps, checkpoint every 0.5 s",
               "train-extractor": "homography pairs of P1_sunny + P1_dusk, SiLK ×0.25, crop 48, 30 steps, "
                                  "checkpoint every 2",
@@ -183,8 +197,9 @@ def main() -> int:
               "correspondences": "P1_sunny + P1_dusk, truth source"}
     for r in rows:
         eq = "n/a (no training state)" if r["equal"] is None else f"{r['equal']}/{r['kills']}"
-        lines.append(f"| {r['verb']} | {inputs[r['verb']]} | {r['reference_s']:.1f} | {r['kills']} | {r['mid_run']} | "
-                     f"{r['clean']}/{r['kills']} | {r['completed']}/{r['kills']} | {eq} | {r['stale_temporaries']} |")
+        lines.append(f"| {r['verb']} | {inputs[r['verb']]} | {r['reference_s']:.1f} | {r['kills']} | "
+                     f"{r['mid_run']} | {r['begun']} | {r['clean']}/{r['kills']} | {r['completed']}/{r['kills']} | "
+                     f"{eq} | {r['stale_temporaries']} |")
     args.out.write_text("\n".join(lines) + "\n")
     print(f"wrote {args.out}")
     return 0

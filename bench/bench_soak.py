@@ -151,8 +151,12 @@ def main() -> int:
     P["localizer"] = ("localizer", {"map_dir": str(map_dir), "trajectory": QUERY, "extractor": "sift",
                                     "max_keypoints": 1024, "k": 5, "follow_checkpoints": False})
     P["live_view"] = ("live_view", {"port": 0, "trajectories": trajs, "diagnostics_period_s": 1.0})
+    # matched subscriptions to wait for: image, camera_info, pose (renderer, generator, live_view), domain
+    # (generator), and the localizer's image + camera_info
+    want_matched = len(trajs) * (3 * 3 + 1) + 2
     player_params = {"bags": bags, "rate": args.rate, "loop": True, "max_loops": args.loops, "shift_stamps": True,
-                     "topics": TOPICS, "progress_period_s": 1.0, "start_delay_s": 1.0, "publish_clock": False}
+                     "topics": TOPICS, "progress_period_s": 1.0, "start_delay_s": 1.0, "publish_clock": False,
+                     "wait_for_subscribers": want_matched, "wait_timeout_s": 60.0}
 
     rclpy.init()
     mon = rclpy.create_node("soak_monitor")
@@ -251,7 +255,7 @@ def summarise(procs, last, counts, codes, t_warm, t_end, args, per_pass, frames_
         elif name == "localizer":
             sent_to, processed = frames.get(QUERY, 0), loc_n
         elif name == "live_view":
-            sent_to, processed = None, int(v[name].get("sent", 0))
+            sent_to, processed = None, int(v[name].get("sent", 0)) + int(v[name].get("skipped", 0))
         else:
             sent_to, processed = None, int(v[name].get("pairs_known", 0))
         faults = {k[6:]: int(x) for k, x in v[name].items() if k.startswith("fault_")}

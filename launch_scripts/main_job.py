@@ -17,9 +17,9 @@ reported under ``runs/<name>/`` (linked as ``runs/latest``).
 5. ``report.md`` / ``report.json`` / figures; the full method table of ``icdc experiment`` is shown from
    its cached results (``--experiment-report``), labelled with their date and command, never as this run's.
 
-Without the official R2D2 weights (``--r2d2-weights``, ``$ICDC_R2D2_WEIGHTS`` or ../shared/data/r2d2/) every
-R2D2 method is marked unavailable with the reason (the fine-tuning starts from them), and the report holds the
-bag summaries and the cached experiment table only.
+The official R2D2 weights come from ``--r2d2-weights``, ``$ICDC_R2D2_WEIGHTS``, the user cache or a first-use
+download (``icdc_ros.features.weights``), resolved before any stage; without them the job writes a report that
+says why and exits 1.
 
 The stages are ``icdc_ros.pipeline.main_job``; this script parses the command line and hands in the
 online graph's node wiring (``icdc_ros.nodes.online_graph``).
@@ -68,9 +68,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--r2d2-options", default='{"min_size": 64}', help="JSON R2D2 pyramid options")
     ap.add_argument("--experiment-report", type=Path, default=EXPERIMENT_REPORT,
                     help="cached `icdc experiment` report.json shown as the full method table")
+    ap.add_argument("--view", action="store_true", help="serve the Foxglove live view on ws://127.0.0.1:PORT "
+                                                        "while the online graph runs (docs/live_view.md)")
+    ap.add_argument("--view-port", type=int, default=8765, help="the live view's port")
+    ap.add_argument("--record", type=Path, default=None, help="record the live view's channels to this MCAP file")
     args = ap.parse_args(argv)
     setup_logging()
-    return run_main_job(MainJobOptions(**vars(args)), REPO, run_graph)
+    view = {"view": True, "view_port": args.view_port} if args.view else {}
+    if args.record:
+        view["view_record"] = str(args.record)
+    opts = {k: v for k, v in vars(args).items() if k not in ("view", "view_port", "record")}
+    return run_main_job(MainJobOptions(**opts, view=view), REPO, run_graph)
 
 
 if __name__ == "__main__":

@@ -10,7 +10,7 @@
         --train-bags bags/P1/* bags/P2/* --nerf bags/nerf/P1 bags/nerf/P2 \\
         --poses .cache/sample_maps/P1/joint/poses.txt .cache/sample_maps/P2/joint/poses.txt \\
         --query-bag bags/P3/P3_snow --map-bags bags/P3/P3_sunny \\
-        --r2d2-weights ../shared/data/r2d2/r2d2_WASF_N16.pt --out runs/online
+        --out runs/online   # --r2d2-weights PATH, else $ICDC_R2D2_WEIGHTS, the user cache or a download
 
 The graph's timeline and outputs: ``icdc_ros.pipeline`` (configuration, state machine, metrics,
 reports) and ``icdc_ros.nodes.online_graph`` (the nodes in one executor). Writes ``OUT/online.json``
@@ -28,6 +28,7 @@ from pathlib import Path
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 from icdc_ros.data import bagio  # noqa: E402
+from icdc_ros.features.weights import WEIGHTS_HELP, resolve_r2d2_weights  # noqa: E402
 from icdc_ros.pipeline import OnlineConfig, nerf_map  # noqa: E402
 from icdc_ros.utils import InputError, atomic_write_text  # noqa: E402
 
@@ -43,12 +44,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--poses", nargs="+", type=Path, required=True, help="refined poses.txt files of the training places")
     ap.add_argument("--query-bag", type=Path, required=True, help="query trajectory of the test place")
     ap.add_argument("--map-bags", nargs="+", type=Path, required=True, help="the test place's reference trajectory bag(s)")
-    ap.add_argument("--r2d2-weights", type=Path, default=REPO.parent / "shared" / "data" / "r2d2" / "r2d2_WASF_N16.pt")
+    ap.add_argument("--r2d2-weights", type=Path, default=None, help=WEIGHTS_HELP)
     ap.add_argument("--out", type=Path, required=True, help="output directory (refused if it exists, unless --overwrite)")
     ap.add_argument("--overwrite", action="store_true")
     d = OnlineConfig()
     for f, v in asdict(d).items():
-        if isinstance(v, dict):
+        if isinstance(v, bool):
+            ap.add_argument(f"--{f.replace('_', '-')}", action=argparse.BooleanOptionalAction, default=v,
+                            help=f"default {v!r}")
+        elif isinstance(v, dict):
             ap.add_argument(f"--{f.replace('_', '-')}", type=json.loads, default=v, help=f"JSON (default {json.dumps(v)})")
         else:
             ap.add_argument(f"--{f.replace('_', '-')}", type=type(v), default=v, help=f"default {v!r}")
@@ -58,9 +62,10 @@ def main(argv: list[str] | None = None) -> int:
     from icdc_ros.nodes.online_graph import run_online_graph
 
     try:
+        weights = resolve_r2d2_weights(args.r2d2_weights)
         trajs = [bagio.bag_trajectory(b) for b in args.train_bags]
         res = run_online_graph(args.train_bags, args.query_bag, args.map_bags, nerf_map(args.nerf, trajs), args.poses,
-                               args.out, args.r2d2_weights, cfg, overwrite=args.overwrite)
+                               args.out, weights, cfg, overwrite=args.overwrite)
     except InputError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -78,3 +78,39 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+def _rclpy_context():
+    import rclpy
+
+    rclpy.init()
+    yield
+    rclpy.shutdown()
+
+
+@pytest.fixture
+def ros():
+    """An rclpy context for one test (nodes are created and spun in-process)."""
+    yield from _rclpy_context()
+
+
+@pytest.fixture(scope="module")
+def ros_module():
+    """An rclpy context shared by a module's tests (many short node tests)."""
+    yield from _rclpy_context()
+
+
+def capture_package_log(caplog, level: int):
+    """Records of the package logger at ``level`` and above, each once: ``icdc_ros.cli.main`` may stop the
+    logger propagating to the root logger, where caplog listens. A generator for a fixture to yield from."""
+    from icdc_ros.utils import logger
+
+    propagate = logger.propagate
+    logger.propagate = False
+    logger.addHandler(caplog.handler)
+    caplog.handler.setLevel(level)
+    try:
+        yield caplog
+    finally:
+        logger.removeHandler(caplog.handler)
+        logger.propagate = propagate

@@ -11,10 +11,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import capture_package_log
 
 from icdc_ros.data import bagio
 from icdc_ros.geometry.camera import PinholeCamera
-from icdc_ros.utils import InputError, logger
+from icdc_ros.utils import InputError
 
 N = 48                      # frames; 192×256 noise images (48 KiB) → rosbags closes a 1 MiB chunk every ~21 frames
 T0 = 1_700_000_000_000_000_000
@@ -47,13 +48,7 @@ def bag(tmp_path_factory) -> Path:
 def warnings_(caplog):
     """WARNING and above of the package logger, each record once (``icdc_ros.cli.main`` may have
     stopped it propagating to the root logger, where caplog listens)."""
-    propagate = logger.propagate
-    logger.propagate = False
-    logger.addHandler(caplog.handler)
-    caplog.handler.setLevel(logging.WARNING)
-    yield caplog
-    logger.removeHandler(caplog.handler)
-    logger.propagate = propagate
+    yield from capture_package_log(caplog, logging.WARNING)
 
 
 def mcap_of(bag_dir: Path) -> Path:

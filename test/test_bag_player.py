@@ -80,13 +80,6 @@ def bags(tmp_path_factory) -> dict[str, Path]:
     return {t: write_bag(root / "bags" / t, t) for t in TRAJS}
 
 
-@pytest.fixture
-def ros():
-    rclpy.init()
-    yield
-    rclpy.shutdown()
-
-
 class Recorder(Node):
     """Records (topic, message) in arrival order for the given topics (+ /clock, /diagnostics)."""
 

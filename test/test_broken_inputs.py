@@ -13,11 +13,12 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from conftest import capture_package_log
 import torch
 
 from icdc_ros.data import bagio
 from icdc_ros.geometry.camera import PinholeCamera
-from icdc_ros.utils import InputError, logger
+from icdc_ros.utils import InputError
 
 TRAJ = "T"
 
@@ -38,13 +39,7 @@ def refused(call, *args, match: str | None = None, names: Path | None = None) ->
 @pytest.fixture
 def errors(caplog):
     """ERROR records of the package logger, each once (``icdc_ros.cli.main`` stops it propagating)."""
-    propagate = logger.propagate
-    logger.propagate = False
-    logger.addHandler(caplog.handler)
-    caplog.handler.setLevel(logging.ERROR)
-    yield caplog
-    logger.removeHandler(caplog.handler)
-    logger.propagate = propagate
+    yield from capture_package_log(caplog, logging.ERROR)
 
 
 # --- NeRF directories --------------------------------------------------------------------------------

@@ -32,13 +32,6 @@ SPACING = "12.0"  # fewer references than the paper's 6 m keeps the test fast; t
 pytestmark = pytest.mark.timeout(120, method="thread")
 
 
-@pytest.fixture
-def ros():
-    rclpy.init()
-    yield
-    rclpy.shutdown()
-
-
 def read(data_dir: Path) -> dict[tuple[str, str], np.ndarray]:
     ds = CorrespondenceDataset([data_dir])
     return {(s.frame_i, s.frame_j): s.matches for s in (ds.load(i) for i in range(len(ds)))}

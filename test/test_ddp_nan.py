@@ -73,7 +73,8 @@ def _rank(rank: int, world: int, port: int, data: str, out: str) -> None:
         return loss, parts
 
     tr._forward_loss = poisoned
-    record = {"params": [n for n, _ in tr.net.named_parameters()], "weights": [_weights(tr)], "nan": [tr.counters["batches_non_finite"]], "result": []}
+    record = {"params": [n for n, _ in tr.net.named_parameters()], "weights": [_weights(tr)],
+              "nan": [tr.counters["batches_non_finite"]], "result": []}
     for step in range(1, STEPS + 1):
         res = tr.train_step(tr.sample_batch(step))
         record["weights"].append(_weights(tr))

@@ -155,6 +155,14 @@ def test_train_nerf_killed_resumes_to_the_uninterrupted_weights(truth_map, tmp_p
     b = load_weights_only(tmp_path / "whole" / BAG.name / "block_000.pt", "uninterrupted")
     assert_tensors_equal(a["field"], b["field"])
     assert torch.equal(a["occupancy"], b["occupancy"])
+    # a kill after the block's manifest was written, before its checkpoint was removed, or during a write:
+    # the re-run keeps the trained block and removes what the killed run left
+    (done / "block_000.ckpt.pt").write_bytes(b"left by a killed run")
+    (done / ".block_000.pt.abc123.tmp").write_bytes(b"half")
+    manifest = (done / "block_000.json").read_text()
+    assert cli(nerf_args(truth_map, killed, config)) == 0
+    assert not ckpt.exists() and temporaries(done) == []
+    assert (done / "block_000.json").read_text() == manifest
 
 
 def extractor_args(data: Path, out: Path, steps: int = 8, crop: int = 32) -> list[str]:
@@ -178,18 +186,21 @@ def test_train_extractor_killed_resumes_to_the_uninterrupted_weights(homography_
     assert_tensors_equal(a["state_dict"], b["state_dict"])
 
 
-def tmp_sibling(out: Path) -> Callable[[], bool]:
-    """True once ``atomic_path``'s temporary sibling of ``out`` exists (the verb is writing)."""
-    return lambda: any(out.parent.glob(f".{out.name}.tmp-*"))
+def writing(out: Path) -> bool:
+    """Does ``atomic_path``'s temporary sibling of ``out`` exist (the verb is writing its output)?"""
+    return any(out.parent.glob(f".{out.name}.tmp-*"))
+
+
+def writing_pairs(out: Path) -> bool:
+    """Has the dataset being written to ``out``'s temporary sibling listed its first pair?"""
+    return any(m.stat().st_size > 0 for m in out.parent.glob(f".{out.name}.tmp-*/manifest.jsonl"))
 
 
 def test_refine_map_killed_while_writing_leaves_no_partial_map(tmp_path):
     out = tmp_path / "map"
-    args = ["refine-map", "--bags", str(BAG), "--out", str(out)]
-    running = kill_during(args, tmp_sibling(out), kill_delay("refine-map", 0.1), tmp_path / "log")
-    if running:
-        assert not out.exists()  # the map appears whole, by one rename, or not at all
-    else:
+    args = ["refine-map", "--bags", str(BAG), "--out", str(out), "--gnss-only"]
+    kill_during(args, lambda: writing(out), kill_delay("refine-map", 0.1), tmp_path / "log")
+    if out.exists():  # the map appears whole, by one rename, or not at all
         check_map(out)
     assert cli(args + ["--overwrite"]) == 0  # a killed run's leftovers do not block a re-run
     check_map(out)
@@ -198,11 +209,7 @@ def test_refine_map_killed_while_writing_leaves_no_partial_map(tmp_path):
 def test_correspondences_killed_mid_dataset_leaves_no_partial_dataset(tmp_path):
     out = tmp_path / "data"
     args = ["correspondences", "--bags", str(BAG), "--source", "truth", "--out", str(out)]
-
-    def writing() -> bool:
-        return any(m.stat().st_size > 0 for m in tmp_path.glob(".data.tmp-*/manifest.jsonl"))
-
-    assert kill_during(args, writing, kill_delay("correspondences", 0.3), tmp_path / "log")
+    assert kill_during(args, lambda: writing_pairs(out), kill_delay("correspondences", 0.3), tmp_path / "log")
     assert not out.exists()
     assert [t for t in temporaries(tmp_path) if t.startswith(".data.tmp-")]  # the killed run's (see docs)
     assert cli(args) == 0  # no --overwrite needed: the dataset was never there

@@ -283,13 +283,6 @@ from icdc_ros.ros.node_base import load_parameter_file, make_executor, spin_unti
 from icdc_ros.ros.qos import qos_for, sensor_data_qos  # noqa: E402
 
 
-@pytest.fixture
-def ros():
-    rclpy.init()
-    yield
-    rclpy.shutdown()
-
-
 def cloud(frame: str, stamp: int, m: np.ndarray) -> PointCloud2:
     data = np.concatenate([m, np.zeros((len(m), 2))], 1).astype("<f4")
     msg = PointCloud2()
@@ -363,3 +356,22 @@ def test_node_forwards_ros_topics(ros, tmp_path, profile):
         summary = make_reader(f).get_summary()
     assert want <= {c.topic for c in summary.channels.values()}
 
+
+
+@pytest.mark.timeout(120, method="thread")
+def test_icdc_play_record_holds_the_replayed_streams(tmp_path):
+    """`icdc play --record`: the live view in the player's executor records every replayed trajectory's
+    camera and pose channels (the same view `--view` serves)."""
+    from icdc_ros.cli import main
+
+    bag = REPO / "bags" / "P1" / "P1_sunny"
+    out = tmp_path / "play.mcap"
+    assert main(["play", str(bag), "--rate", "0", "--topics", "camera/image_raw", "camera/pose",
+                 "--wait-for-subscribers", "2", "--executor", "single", "--record", str(out)]) == 0
+    with open(out, "rb") as f:
+        counts: dict[str, int] = {}
+        for _, ch, _ in make_reader(f).iter_messages():
+            counts[ch.topic] = counts.get(ch.topic, 0) + 1
+    frames = len(list(bagio.iter_bag(bag, topics=["/P1_sunny/camera/image_raw"])))
+    assert counts.get("/P1_sunny/camera/image_raw") == frames > 0, counts
+    assert counts.get("/P1_sunny/camera/pose", 0) > 0 and counts.get("/P1_sunny/camera/pose/path", 0) > 0, counts

@@ -36,13 +36,6 @@ TRAJ = "P1_sunny"
 pytestmark = pytest.mark.timeout(150, method="thread")
 
 
-@pytest.fixture
-def ros():
-    rclpy.init()
-    yield
-    rclpy.shutdown()
-
-
 @pytest.fixture(scope="module")
 def sift_map(tmp_path_factory) -> Path:
     """Reference map of P1_sunny's even frames (truth poses, SIFT); odd frames are held out."""

@@ -38,10 +38,8 @@ pytestmark = pytest.mark.timeout(60, method="thread")
 
 
 @pytest.fixture(scope="module")
-def ros():
-    rclpy.init()
-    yield
-    rclpy.shutdown()
+def ros(ros_module):
+    return None
 
 
 @pytest.fixture
@@ -511,7 +509,7 @@ def test_invalid_parameters_fall_back_to_defaults_and_are_counted(ros, monkeypat
     assert node.p[wrong_type[0]] == module.PARAMS[wrong_type[0]].default
     assert node.diagnostics.faults["invalid_parameter"] == 2
     if name == "bag_player":  # a replay other than the one asked for would be wrong: it plays nothing
-        assert node.player is None and "refused" in node.errors[0]
+        assert node.player is None and node.errors[0].startswith("not playing") and "qos_depth" in node.errors[0]
     before = node.p[runtime[0]]
     result = node.set_parameters([Parameter(runtime[0], value=runtime[1])])[0]
     assert not result.successful and "refused" in result.reason and node.p[runtime[0]] == before

@@ -1,13 +1,13 @@
 """Every node's per-frame state is bounded: 10 000 frames (messages, announcements) driven through each
 node's callbacks, with its heavy library call stubbed, leave every container at or below its bound,
-and Python allocations grow by less than a small limit between warm-up and the end (tracemalloc)."""
+and Python allocations grow by less than a small limit after warm-up (tracemalloc)."""
 from __future__ import annotations
 
+import gc
 import itertools
 import json
 import tracemalloc
 
-import numpy as np
 import pytest
 
 rclpy = pytest.importorskip("rclpy")
@@ -16,6 +16,7 @@ from rclpy.publisher import Publisher  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 
 from icdc_ros.data.player import PlayItem  # noqa: E402
+from icdc_ros.localization.pose import PoseResult  # noqa: E402
 from icdc_ros.nodes import (bag_player, correspondence_generator, depth_renderer, extractor_trainer,  # noqa: E402
                             live_view, localizer)
 from icdc_ros.ros import convert  # noqa: E402
@@ -23,16 +24,15 @@ from test_node_faults import (GEN_TOPICS, LOC_TOPICS, RENDERER_TOPICS, VIEW_TOPI
                               FakeRenderer, FakeTrainer, callbacks_of, frame)
 
 FRAMES = 10_000
-WARM_UP = 2_000  # frames before the allocation baseline (every bound is reached by then)
-GROWTH_LIMIT = 256 * 1024  # bytes of Python allocations allowed to grow over the measured frames
+CYCLE = 1_500  # traced frames before the baseline: every bounded container is refilled with traced objects
+MEASURED = 2_500  # traced frames between the baseline and the end
+GROWTH_LIMIT = 200 * 1024  # bytes of Python allocations allowed to grow over the measured frames (80 B/frame)
 pytestmark = pytest.mark.timeout(120, method="thread")
 
 
 @pytest.fixture(scope="module")
-def ros():
-    rclpy.init()
-    yield
-    rclpy.shutdown()
+def ros(ros_module):
+    return None
 
 
 @pytest.fixture
@@ -51,15 +51,23 @@ def restamp(msgs: dict, stamp: int) -> None:
         m.header.stamp.sec, m.header.stamp.nanosec = stamp // 1_000_000_000, stamp % 1_000_000_000
 
 
-def drive(step, frames: int = FRAMES, warm_up: int = WARM_UP) -> int:
-    """Run ``step(i)`` for ``frames`` frames; returns the traced allocation growth (bytes) after warm-up."""
-    for i in range(warm_up):
+def drive(step, frames: int = FRAMES) -> int:
+    """Run ``step(i)`` for ``frames`` frames; returns the growth (bytes) of the Python allocations over
+    the last ``MEASURED`` of them. Tracing starts ``CYCLE`` frames before the baseline, so that what
+    the bounded containers hold at the baseline was allocated under tracing too (a container that
+    replaces its items is no growth; one that keeps them is)."""
+    untraced = frames - CYCLE - MEASURED
+    for i in range(untraced):
         step(i)
     tracemalloc.start()
     try:
-        base = tracemalloc.take_snapshot()
-        for i in range(warm_up, frames):
+        for i in range(untraced, untraced + CYCLE):
             step(i)
+        gc.collect()
+        base = tracemalloc.take_snapshot()
+        for i in range(untraced + CYCLE, frames):
+            step(i)
+        gc.collect()
         end = tracemalloc.take_snapshot()
     finally:
         tracemalloc.stop()
@@ -122,12 +130,22 @@ def test_correspondence_generator_memory_is_bounded(ros, tmp_path, quiet):
     node.destroy_node()
 
 
+class SometimesLost(FakeLocalizer):
+    """Localizes one frame in five (a failure status for the others: both paths of the node, faster)."""
+
+    n = 0
+
+    def localize(self, image, cam):
+        self.n += 1
+        return super().localize(image, cam) if self.n % 5 == 0 else PoseResult(False, "too few inliers", None, None, 3, 1)
+
+
 def test_localizer_memory_is_bounded(ros, tmp_path, quiet):
     kept = 1000
     node = localizer.LocalizerNode(parameter_overrides=[
         Parameter("map_dir", value=str(tmp_path / "no_map")), Parameter("trajectory", value="A"),
         Parameter("results_kept", value=kept)])
-    node.loc = FakeLocalizer()
+    node.loc = SometimesLost()
     growth = drive(frame_stepper(node, LOC_TOPICS, ("image", "info")))
     assert node.localized == FRAMES - FRAMES // 10
     assert len(node.results) == kept and len(node._done) <= node._done.maxlen

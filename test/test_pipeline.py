@@ -59,7 +59,8 @@ def test_online_graph_trains_and_localizes_with_both_networks(setup, r2d2_weight
     b = setup["bags"]
     out = tmp_path / "online"
     res = run_online_graph([b["P1_sunny"], b["P1_snow"]], b["P1_snow"], [b["P1_sunny"]],
-                           {"P1_sunny": setup["nerf"], "P1_snow": setup["nerf"]}, [setup["poses"]], out, weights, _cfg())
+                           {"P1_sunny": setup["nerf"], "P1_snow": setup["nerf"]}, [setup["poses"]], out, weights,
+                           _cfg(view_record=str(tmp_path / "view.mcap")))
     assert res["finished"] and not res["timed_out"], res["timeline"]
     # stream: every frame played was rendered and reached the generator; pairs written to the dataset
     assert res["player"]["frames_played"] == 16 == res["depth"]["rendered"] == res["correspondences"]["frames_in"]
@@ -95,6 +96,13 @@ def test_online_graph_trains_and_localizes_with_both_networks(setup, r2d2_weight
         assert (out / f"depth_{traj}.png").stat().st_size > 5_000
     assert [e["event"] for e in res["timeline"]][-1] == "done"
     json.dumps(res)  # JSON-able
+    # the live view watched the graph: its recording holds the camera, depth, pairs, trainer and localizer channels
+    from mcap.reader import make_reader
+
+    with open(tmp_path / "view.mcap", "rb") as f:
+        seen = {ch.topic for _, ch, _ in make_reader(f).iter_messages()}
+    assert {"/P1_sunny/camera/image_raw", "/P1_snow/camera/depth", "/query/camera/image_raw",
+            "/localization/pose", "/extractor/checkpoint"} <= seen, sorted(seen)
 
 
 def test_bad_inputs_are_refused_before_any_node(setup, tmp_path):
@@ -172,7 +180,7 @@ def test_coordinator_runs_its_states_through_duck_typed_parts():
     player = SimpleNamespace(done=_Done(), player=SimpleNamespace(poses_missing=0), sent=4)
     gen = SimpleNamespace(frames_in=2, flushed=False, gen=SimpleNamespace(pairs=3))
     gen.flush = lambda: setattr(gen, "flushed", True)
-    loc = SimpleNamespace(network="r2d2@official", results=[], busy=False, checkpoints=[])
+    loc = SimpleNamespace(network="r2d2@official", localized=0, busy=False, checkpoints=[])
     rec = SimpleNamespace(frames=2)
 
     def make_query_player(k):

@@ -33,13 +33,6 @@ STAMP = 1_700_000_000_000_000_000
 pytestmark = pytest.mark.timeout(60, method="thread")
 
 
-@pytest.fixture
-def ros():
-    rclpy.init()
-    yield
-    rclpy.shutdown()
-
-
 def publisher_qos(reliability: str) -> QoSProfile:
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.BEST_EFFORT
                       if reliability == "best_effort" else ReliabilityPolicy.RELIABLE)
@@ -122,7 +115,7 @@ def test_correspondence_generator_receives_from_any_publisher(ros, tmp_path, rel
     node = make_generator(tmp_path)
     topics = {k: f"/A/{k}" for k in frame_messages()}
     assert feed(node, topics, reliability, lambda: node.frames_in >= 1), node.errors
-    assert not node.errors
+    assert set(node.errors) <= {"stamp_repeated"}  # feed() resends its one frame: repeats are dropped, counted
     node.destroy_node()
 
 

@@ -8,12 +8,13 @@ random weights); SiLK starts from scratch (its published weights are not reachab
 draws ``batch`` pairs, augments them (``augment.py``) and takes one Adam step (naver/r2d2's lr 1e-4,
 weight decay 5e-4). Everything random is a function of (seed, rank, step), so a resumed run continues
 the same sequence (with a ``--steps`` budget, a run resumed after a kill ends on the weights of an
-uninterrupted one, bit for bit; ``--minutes`` stops where the clock says). ``CKPT_DIR/latest.pt`` is always the newest complete checkpoint (written to a
-temporary file and renamed); ``step_<N>.pt`` keep the last few. A checkpoint holds only tensors and
-plain values (``torch.load(weights_only=True)``): ``extractor``, ``arch`` (R2D2: mchan, dim — what
-``load_r2d2`` reads) or ``silk_arch``, ``state_dict``, ``optimizer``, ``step``, ``config``, ``counters``,
-``history`` ([step, held-out loss] rows). Held-out loss: a fixed, deterministically augmented set of
-held-out pairs (``dataset.is_held_out``), in eval mode, logged at the start and every ``val_every`` steps.
+uninterrupted one, bit for bit; ``--minutes`` stops where the clock says). ``CKPT_DIR/latest.pt`` is
+always the newest complete checkpoint (written to a temporary file and renamed); ``step_<N>.pt`` keep
+the last few. A checkpoint holds only tensors and plain values (``torch.load(weights_only=True)``):
+``extractor``, ``arch`` (R2D2: mchan, dim — what ``load_r2d2`` reads) or ``silk_arch``, ``state_dict``,
+``optimizer``, ``step``, ``config``, ``counters``, ``history`` ([step, held-out loss] rows). Held-out
+loss: a fixed, deterministically augmented set of held-out pairs (``dataset.is_held_out``), in eval
+mode, logged at the start and every ``val_every`` steps.
 
 Bad input is counted, never fatal: a pair whose file is missing, an empty pair or one with too few
 correspondences after cropping (redrawn), a non-finite loss or gradient (the step is skipped — no

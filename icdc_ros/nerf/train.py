@@ -324,7 +324,6 @@ def train_block(cfg: NerfConfig, fr: Frames, blk: Block, held_out: set[int], min
     man["share_inside_box"] = {f"x{2 ** k}": share_inside_box(Xn, 2 ** k) for k in range(cfg.cascades)}
     logger.info("%s/%s: %d training frames, %d map points, %.0f %% inside the ×16 box (paper: ~80 %%)",
                 fr.traj, blk.name, len(idx), n_pts, 100 * man["share_inside_box"]["x16"])
-    remove_stale_temporaries(out_dir, blk.name)
     ckpt = Checkpointer(out_dir / f"{blk.name}.ckpt.pt", provenance)
     ckpt.load()
     rng = np.random.default_rng(cfg.seed + 1000 * blk.index)
@@ -458,6 +457,7 @@ def train(bags: list[Path], map_dir: Path, out: Path, cfg: NerfConfig, minutes: 
     for j, (fr, b, held, prov, tdir, bag) in enumerate(jobs):
         if j % shard[1] != shard[0]:
             continue
+        remove_stale_temporaries(tdir, b.name)
         path = tdir / f"{b.name}.json"
         if path.is_file():
             old = mf.read_json(path, "block manifest")

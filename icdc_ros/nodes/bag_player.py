@@ -248,7 +248,8 @@ class BagPlayerNode(Node):
         level = ERROR if self.player is None or (self.errors and not self.sent) else WARN if self.errors else OK
         message = "; ".join(self.errors[-3:]) if self.errors else ("finished" if values["finished"] else "playing")
         self.diagnostics.publish(level, message, values)
-        self.get_logger().info(f"sent {self.sent}/{total} ({pct:.1f} %), {values['rate_msgs_per_s']} msg/s"
+        self.get_logger().info(f"sent {self.sent}/{total * passes or 'inf'} ({pct:.1f} %), "
+                               f"{values['rate_msgs_per_s']} msg/s"
                                + (f", {len(self.errors)} error(s)" if self.errors else ""))
 
     def wait_for_acks(self, timeout_s: float = 2.0) -> None:
@@ -296,6 +297,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="events (rclpy.experimental.EventsExecutor, default, faster) or single (SingleThreadedExecutor)")
     parser.add_argument("--params-file", metavar="YAML",
                         help="ROS parameter file (/**: ros__parameters:, as config/bag_player.yaml); command-line options override it")
+    parser.add_argument("--view", action="store_true",
+                        help="serve the Foxglove live view of the replayed topics on ws://127.0.0.1:PORT (docs/live_view.md)")
+    parser.add_argument("--view-port", type=int, default=8765, metavar="PORT", help="the live view's port (default 8765)")
+    parser.add_argument("--record", metavar="FILE.mcap", help="record the live view's channels to this MCAP file")
     parser.add_argument("--dry-run", action="store_true",
                         help="print what would be published (play_ns topic msgtype stamp_ns bytes); no ROS graph")
 
@@ -312,6 +317,25 @@ def parameters_from_args(args: argparse.Namespace) -> dict:
              "shift_stamps": args.shift_stamps}
     values.update({k: v for k, v in given.items() if v is not None})
     return values
+
+
+def _live_view(args: argparse.Namespace, values: dict, player: BagPlayerNode):
+    """A ``live_view`` node in the player's executor, showing every replayed trajectory."""
+    from rclpy.parameter import Parameter
+
+    from icdc_ros.data import bagio
+    from icdc_ros.data.player import find_bags
+    from icdc_ros.nodes.live_view import LiveViewNode
+
+    bags, _ = find_bags(values["bags"])
+    trajs = sorted({bagio.bag_trajectory(b) for b in bags})
+    over = {"port": int(args.view_port) if args.view else -1, "record": args.record or "", "trajectories": trajs,
+            "qos_profile": "reliable" if values["qos_profile"] == "reliable" else "sensor_data"}
+    view = LiveViewNode(parameter_overrides=[Parameter(k, value=v) for k, v in over.items()])
+    if view.errors:
+        view.destroy_node()
+        raise InputError(f"live view: {view.errors[0]}")
+    return view
 
 
 def run(args: argparse.Namespace) -> int:
@@ -331,12 +355,17 @@ def run(args: argparse.Namespace) -> int:
                                                   if not (isinstance(v, list) and not v)])
         executor = make_executor(values["executor"])
         executor.add_node(node)
+        view = _live_view(args, values, node) if (getattr(args, "view", False) or getattr(args, "record", None)) else None
+        if view is not None:
+            executor.add_node(view)
         try:
             play(executor, node)
         except KeyboardInterrupt:
             logger.info("interrupted after %d messages", node.sent)
         executor.shutdown()
         node.destroy_node()
+        if view is not None:
+            view.destroy_node()  # closes the server and renames the recording into place
     finally:
         if rclpy.ok():
             rclpy.shutdown()

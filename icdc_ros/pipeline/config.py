@@ -36,6 +36,9 @@ class OnlineConfig:
     executor: str = "single"               # single | events (never multi-threaded)
     torch_threads: int = 0                 # 0 = leave torch's count as the process set it
     idle_s: float = 10.0                   # a stage with no progress for this long after its input ended is over
+    view: bool = False                     # the Foxglove live view (icdc_ros.view) on 127.0.0.1:view_port
+    view_port: int = 8765
+    view_record: str = ""                  # MCAP file the live view's channels are recorded to ("" = none)
 
 
 def set_torch_threads(cfg: OnlineConfig) -> None:

@@ -56,13 +56,13 @@ class Coordinator:
         self.query_players.append(qp)
         self.ex.add_node(qp)
         step = self.target["step"] if self.target else 0
-        self.rounds.append({"round": k, "network": self.loc.network, "step": step, "start_results": len(self.loc.results),
+        self.rounds.append({"round": k, "network": self.loc.network, "step": step, "start_results": self.loc.localized,
                             "t_start": time.monotonic()})
         self.event("query round start", round=k, network=self.loc.network, step=step)
 
     def _round_done(self) -> bool:
         r, qp = self.rounds[-1], self.query_players[-1]
-        got = len(self.loc.results) - r["start_results"]
+        got = self.loc.localized - r["start_results"]
         if not qp.done.done():
             return False
         if got >= self.per_round or self._stalled(("round", r["round"], got)):
@@ -93,7 +93,7 @@ class Coordinator:
             return
         if "player done" not in [e["event"] for e in self.events]:
             self.event("player done", frames=self.rec.frames, messages=self.player.sent)
-        key = ("stream", rendered, self.gen.frames_in, len(self.loc.results))
+        key = ("stream", rendered, self.gen.frames_in, self.loc.localized)
         if (rendered < posed or self.gen.frames_in < rendered) and not self._stalled(key):
             return
         if "wall_s" not in self.rounds[0] and not self._round_done():

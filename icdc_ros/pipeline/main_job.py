@@ -8,7 +8,7 @@ import json
 import os
 import subprocess
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable
@@ -42,6 +42,7 @@ class MainJobOptions:
     online_config: str = ""                # JSON OnlineConfig overrides
     max_keypoints: int = 1024
     r2d2_options: str = '{"min_size": 64}'  # JSON
+    view: dict = field(default_factory=dict)  # live-view OnlineConfig keys (view, view_port, view_record)
 
 
 def git_commit(repo: Path) -> str:
@@ -87,7 +88,7 @@ def run_main_job(opts: MainJobOptions, repo: Path, run_graph: Callable[..., dict
         exp = Experiment(bags, run_dir, cfg, opts.bags if opts.bags.is_dir() else None)
         threads = int(os.environ.get("ICDC_TORCH_THREADS", os.cpu_count() or 1))
         ocfg = OnlineConfig(**{"max_keypoints": opts.max_keypoints, "r2d2_options": r2d2_options,
-                               "torch_threads": threads, **online_over})
+                               "torch_threads": threads, **opts.view, **online_over})
     except (InputError, TypeError, json.JSONDecodeError) as exc:
         logger.error("%s", exc)
         return 2

@@ -42,7 +42,7 @@ def collect(coord: Coordinator, finished: bool, wall: float, trajs, rec, rendere
         "timeline": coord.events,
         "player": {"frames_played": rec.frames, "messages": player.sent, "poses_missing": player.player.poses_missing
                    if player.player else None, "wall_s": t_events.get("player done"), "trajectories": list(trajs)},
-        "depth": {"rendered": len(lat), "latency_ms_median": median(lat),
+        "depth": {"rendered": sum(r.rendered for r in renderers), "latency_ms_median": median(lat),
                   "latency_ms_p90": float(np.percentile(lat, 90)) if lat else None, "render_scale": coord.cfg.render_scale},
         "correspondences": {"frames_in": gen.frames_in, "pairs": g["pairs"], "intra": g["intra"], "cross": g["cross"],
                             "drops": g["drops"], "mean_valid_ratio": g["mean_valid_ratio"],

@@ -320,8 +320,9 @@ def run_node(make_node: Callable[[], Node], args=None, default_executor: str = "
              spin: Callable[[Executor, Node], Any] | None = None,
              on_exit: Callable[[Node], None] | None = None) -> None:
     """The body of every node's ``main()`` (``ros2 run icdc_ros <node>``): rclpy.init, build the node,
-    spin it in the executor its ``executor`` parameter names (else ``default_executor``; a bad name
-    is logged and 'single' used), ``on_exit(node)`` and a clean shutdown, also on Ctrl-C."""
+    spin it (``spin``, default ``spin_forever``) in the executor its ``executor`` parameter names (else
+    ``default_executor``; a bad name is logged and 'single' used), ``on_exit(node)`` and a clean
+    shutdown, also on Ctrl-C."""
     rclpy.init(args=args)
     node = make_node()
     try:
@@ -331,7 +332,7 @@ def run_node(make_node: Callable[[], Node], args=None, default_executor: str = "
         executor = make_executor("single")
     executor.add_node(node)
     try:
-        (spin or (lambda ex, _node: ex.spin()))(executor, node)
+        (spin or spin_forever)(executor, node)
     except KeyboardInterrupt:
         pass
     finally:
@@ -341,6 +342,14 @@ def run_node(make_node: Callable[[], Node], args=None, default_executor: str = "
         node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()
+
+
+def spin_forever(executor: Executor, _node: Node | None = None, step_s: float = 0.1) -> None:
+    """Spin ``executor`` until its context shuts down (Ctrl-C, rclpy.shutdown). ``spin_once`` in a loop:
+    rclpy's ``EventsExecutor.spin()`` ran no callback at all in a node's own process (its timers and
+    subscriptions stayed silent), while ``spin_once`` runs them."""
+    while rclpy.ok(context=executor.context):
+        executor.spin_once(timeout_sec=step_s)
 
 
 def spin_until(executor: Executor, condition: Callable[[], bool], timeout_s: float, step_s: float = 0.01) -> bool:
