@@ -102,7 +102,9 @@ def verb_runs(verb: str, work: Path) -> tuple:
         def check(out):
             if out.exists():
                 kr.check_map(out)
-        return cmd, check, lambda out: cmd(out) + ["--overwrite"], None, kr.writing, "0.15 s"
+        def at_work(out):  # writing, or already renamed into place while the process exits
+            return kr.writing(out) or out.exists()
+        return cmd, check, lambda out: cmd(out) + ["--overwrite"], None, at_work, "0.15 s"
     if verb == "correspondences":
         def cmd(out):
             return ["correspondences", "--bags", *map(str, BAGS), "--source", "truth", "--out", str(out)]

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import contextlib
+import glob
 import logging
 import os
 import shutil
@@ -180,6 +181,36 @@ def write_output_marker(directory: Path, kind: str | None = None) -> None:
         f"{kind or 'icdc_ros'}\nwritten by icdc_ros; `--overwrite` may replace this directory\n", encoding="utf-8")
 
 
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
+
+
+def remove_dead_temporaries(path: Path) -> list[Path]:
+    """Remove the temporaries of ``path`` (``.NAME.tmp-<pid>-*``, ``.NAME.old-<pid>``) whose writer process is
+    gone — a killed run's leftovers; a live writer's are kept. Returns what was removed."""
+    path = Path(path)
+    removed = []
+    for p in path.parent.glob(f".{glob.escape(path.name)}.*"):
+        rest = p.name[len(path.name) + 2:]
+        kind, _, tail = rest.partition("-")
+        pid = tail.split("-", 1)[0]
+        if kind not in ("tmp", "old") or not pid.isdigit() or _pid_alive(int(pid)):
+            continue
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+        removed.append(p)
+        logger.info("removed %s (left by an interrupted run)", p)
+    return removed
+
+
 @contextlib.contextmanager
 def atomic_path(path: Path, kind: str | None = None) -> Iterator[Path]:
     """Yield a temporary sibling path (file or directory) that is renamed onto ``path`` on success.
@@ -192,6 +223,7 @@ def atomic_path(path: Path, kind: str | None = None) -> Iterator[Path]:
     path = Path(path)
     _output_kind(kind)
     path.parent.mkdir(parents=True, exist_ok=True)
+    remove_dead_temporaries(path)
     tmp = path.parent / f".{path.name}.tmp-{os.getpid()}-{next(tempfile._get_candidate_names())}"
     try:
         yield tmp

@@ -165,7 +165,7 @@ def test_train_nerf_killed_resumes_to_the_uninterrupted_weights(truth_map, tmp_p
     assert (done / "block_000.json").read_text() == manifest
 
 
-def extractor_args(data: Path, out: Path, steps: int = 8, crop: int = 32) -> list[str]:
+def extractor_args(data: Path, out: Path, steps: int = 12, crop: int = 32) -> list[str]:
     return ["train-extractor", "--data", str(data), "--extractor", "silk", "--silk-width", "0.25", "--crop", str(crop),
             "--batch", "1", "--steps", str(steps), "--checkpoint-every", "2", "--held-out", "0",
             "--val-every", "1000000", "--device", "cpu", "--precision", "fp32", "--threads", "1", "--out", str(out)]
@@ -174,15 +174,15 @@ def extractor_args(data: Path, out: Path, steps: int = 8, crop: int = 32) -> lis
 def test_train_extractor_killed_resumes_to_the_uninterrupted_weights(homography_data, tmp_path):
     killed = tmp_path / "killed"
     assert kill_during(extractor_args(homography_data, killed), (killed / "latest.pt").exists,
-                       kill_delay("train-extractor", 0.3), tmp_path / "log")
+                       kill_delay("train-extractor", 0.2), tmp_path / "log")
     steps = check_checkpoints(killed)
-    assert steps and max(steps) < 8
+    assert steps and max(steps) < 12
     assert cli(extractor_args(homography_data, killed) + ["--resume"]) == 0
     assert cli(extractor_args(homography_data, tmp_path / "whole")) == 0
     assert temporaries(killed) == []
     a = load_weights_only(killed / "latest.pt", "resumed")
     b = load_weights_only(tmp_path / "whole" / "latest.pt", "uninterrupted")
-    assert a["step"] == b["step"] == 8
+    assert a["step"] == b["step"] == 12
     assert_tensors_equal(a["state_dict"], b["state_dict"])
 
 
@@ -199,7 +199,7 @@ def writing_pairs(out: Path) -> bool:
 def test_refine_map_killed_while_writing_leaves_no_partial_map(tmp_path):
     out = tmp_path / "map"
     args = ["refine-map", "--bags", str(BAG), "--out", str(out), "--gnss-only"]
-    kill_during(args, lambda: writing(out), kill_delay("refine-map", 0.1), tmp_path / "log")
+    kill_during(args, lambda: writing(out) or out.exists(), kill_delay("refine-map", 0.1), tmp_path / "log")
     if out.exists():  # the map appears whole, by one rename, or not at all
         check_map(out)
     assert cli(args + ["--overwrite"]) == 0  # a killed run's leftovers do not block a re-run
@@ -208,9 +208,26 @@ def test_refine_map_killed_while_writing_leaves_no_partial_map(tmp_path):
 
 def test_correspondences_killed_mid_dataset_leaves_no_partial_dataset(tmp_path):
     out = tmp_path / "data"
-    args = ["correspondences", "--bags", str(BAG), "--source", "truth", "--out", str(out)]
-    assert kill_during(args, lambda: writing_pairs(out), kill_delay("correspondences", 0.3), tmp_path / "log")
+    args = ["correspondences", "--bags", str(BAG), "--source", "truth", "--ref-spacing-m", "1", "--out", str(out)]
+    assert kill_during(args, lambda: writing_pairs(out), kill_delay("correspondences", 0.15), tmp_path / "log")
     assert not out.exists()
     assert [t for t in temporaries(tmp_path) if t.startswith(".data.tmp-")]  # the killed run's (see docs)
     assert cli(args) == 0  # no --overwrite needed: the dataset was never there
-    assert check_dataset(out) > 10
+    assert check_dataset(out) > 50
+    assert not [t for t in temporaries(tmp_path) if t.startswith(".data.")]  # the re-run removed the dead writer's
+
+
+def test_atomic_path_removes_dead_writers_temporaries_only(tmp_path):
+    """A killed writer's ``.NAME.tmp-<pid>-*`` / ``.NAME.old-<pid>`` are removed by the next write of NAME;
+    a live writer's (this process) and other outputs' temporaries stay."""
+    from icdc_ros.utils import atomic_path
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True, check=True).stdout.strip()
+    for name in (f".out.tmp-{dead}-abc", f".out.old-{dead}", f".out.tmp-{os.getpid()}-live", f".other.tmp-{dead}-x"):
+        (tmp_path / name).mkdir()
+    (tmp_path / f".out.tmp-{dead}-file").write_text("half")
+    with atomic_path(tmp_path / "out") as tmp:
+        tmp.mkdir()
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        ["out", f".out.tmp-{os.getpid()}-live", f".other.tmp-{dead}-x"])
