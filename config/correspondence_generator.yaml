@@ -24,7 +24,7 @@
     visit_gap_s: 5.0
     min_intra_baseline_m: 1.0
     cell_m: 2.0
-    max_frames_per_cell: 32
+    max_frames_per_cell: 4
     flush_idle_s: 2.0
     qos_depth: 30
     diagnostics_period_s: 2.0

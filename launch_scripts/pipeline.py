@@ -30,7 +30,7 @@ os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 from icdc_ros.data import bagio  # noqa: E402
 from icdc_ros.features.weights import WEIGHTS_HELP, resolve_r2d2_weights  # noqa: E402
 from icdc_ros.pipeline import OnlineConfig, nerf_map  # noqa: E402
-from icdc_ros.utils import InputError, atomic_write_text  # noqa: E402
+from icdc_ros.utils import InputError  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -69,7 +69,6 @@ def main(argv: list[str] | None = None) -> int:
     except InputError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    atomic_write_text(args.out / "online.json", json.dumps(res, indent=1) + "\n")
     L = res["localization"]["per_network"]
     print(json.dumps({"total_s": res["total_s"], "end": res["end_reason"], "pairs": res["correspondences"]["pairs"],
                       "steps": res["training"]["steps"], "localization": L}, indent=1))

@@ -1,10 +1,11 @@
-"""SIGKILL at a seeded random point of ``icdc train-nerf``, ``train-extractor``, ``refine-map`` and
-``correspondences`` (each a subprocess on a tiny input): afterwards every path another stage reads is
-absent or complete, and resuming (the training verbs) or re-running completes; resumed training ends on
-the weights of an uninterrupted run, bit for bit (``--steps`` budgets). The kill lands a seeded random
-delay after a sign that the verb is in the middle of its work (its first checkpoint, its temporary
-output directory, its first pair); ``ICDC_KILL_SEED`` picks another draw. bench/bench_faults.py runs
-many seeds on the same helpers."""
+"""SIGKILL at a seeded random point of ``icdc train-nerf``, ``train-extractor``, ``refine-map``,
+``correspondences`` and ``experiment`` (each a subprocess on a tiny input): afterwards every path another
+stage reads is absent or complete, and resuming (the training verbs, the experiment) or re-running
+completes; resumed training ends on the weights of an uninterrupted run, bit for bit (``--steps``
+budgets), a resumed experiment on an uninterrupted run's report. The kill lands a seeded random delay
+after a sign that the verb is in the middle of its work (its first checkpoint, its temporary output
+directory, its first pair, its first stage output); ``ICDC_KILL_SEED`` picks another draw.
+bench/bench_faults.py runs many seeds on the same helpers, and kills the online graph's process too."""
 from __future__ import annotations
 
 import json
@@ -32,14 +33,16 @@ TINY_NERF = dict(hash_levels=6, hash_log2_size=10, hidden=16, grid_resolution=16
 pytestmark = [pytest.mark.timeout(120), pytest.mark.usefixtures("one_torch_thread")]
 
 
+ICDC = [sys.executable, "-m", "icdc_ros"]
+
+
 def kill_during(args: list[str], started: Callable[[], bool], delay_s: float, log: Path,
-                timeout_s: float = 60.0) -> bool:
-    """Run ``icdc ARGS`` as a subprocess, SIGKILL it ``delay_s`` after ``started()`` first holds; returns
-    whether it was still running when the signal went (False: it had finished before)."""
+                timeout_s: float = 60.0, program: list[str] = ICDC) -> bool:
+    """Run ``icdc ARGS`` (or ``PROGRAM ARGS``) as a subprocess, SIGKILL it ``delay_s`` after ``started()``
+    first holds; returns whether it was still running when the signal went (False: it had finished before)."""
     env = dict(os.environ, OMP_NUM_THREADS="1", ICDC_TORCH_THREADS="1", PYTHONPATH=str(REPO))
     with open(log, "w") as f:
-        proc = subprocess.Popen([sys.executable, "-m", "icdc_ros", *args], stdout=f, stderr=subprocess.STDOUT,
-                                env=env, cwd=REPO)
+        proc = subprocess.Popen([*program, *args], stdout=f, stderr=subprocess.STDOUT, env=env, cwd=REPO)
     try:
         deadline = time.monotonic() + timeout_s
         while not started():
@@ -215,6 +218,137 @@ def test_correspondences_killed_mid_dataset_leaves_no_partial_dataset(tmp_path):
     assert cli(args) == 0  # no --overwrite needed: the dataset was never there
     assert check_dataset(out) > 50
     assert not [t for t in temporaries(tmp_path) if t.startswith(".data.")]  # the re-run removed the dead writer's
+
+
+# --- icdc experiment -------------------------------------------------------------------------------------
+
+def experiment_args(bags: Path, out: Path, steps: int = 1) -> list[str]:
+    """The cheapest experiment that still runs every kind of stage it caches: a homography dataset, a SiLK
+    training run and both benchmarks (no NeRF, no map: the synthetic bags carry true poses)."""
+    return ["experiment", "--bags", str(bags), "--out", str(out), "--methods", "silk_homography", "--seeds", "1",
+            "--silk-steps", str(steps), "--batch", "1", "--crop", "64", "--max-keypoints", "256", "--threads", "1"]
+
+
+def check_whole_file(p: Path) -> None:
+    """``p`` parses as its format (a half-written file does not)."""
+    if p.suffix == ".json":
+        json.loads(p.read_text())
+    elif p.suffix == ".jsonl":
+        for line in p.read_text().splitlines():
+            json.loads(line)
+    elif p.suffix == ".pt":
+        assert isinstance(load_weights_only(p, "weights"), dict)
+    elif p.suffix == ".npy":
+        np.load(p)
+    elif p.suffix == ".npz":
+        with np.load(p) as z:
+            for k in z.files:
+                z[k]
+    elif p.suffix == ".png":
+        assert p.read_bytes()[-8:-4] == b"IEND", f"{p}: truncated PNG"
+    elif p.suffix == ".h5":
+        import h5py
+
+        with h5py.File(p, "r") as f:
+            f.visititems(lambda _, obj: obj[()] if isinstance(obj, h5py.Dataset) else None)
+    elif p.suffix in (".txt", ".md"):
+        p.read_text()
+    else:  # a format without a cheap parser here (COLMAP .bin, .mcap): readable
+        p.read_bytes()
+
+
+def check_experiment(run: Path) -> list[str]:
+    """Every file of an experiment run directory that a later stage, a resume or a reader opens is whole,
+    and every stage that counts as done (the experiment skips it on --resume) is complete; returns the
+    hidden temporaries (no reader opens them)."""
+    hidden = []
+    for p in sorted(run.rglob("*")):
+        rel = p.relative_to(run)
+        if any(part.startswith(".") for part in rel.parts):
+            if p.name != ".icdc_output" and not any(part.startswith(".") for part in rel.parts[:-1]):
+                hidden.append(str(rel))
+            continue
+        if p.is_file():
+            check_whole_file(p)
+    for d in run.glob("data/*/*"):
+        if not d.name.startswith("."):
+            check_dataset(d)
+    for t in run.glob("train/*/seed*"):
+        steps = check_checkpoints(t)
+        if (t / "done.json").is_file():  # done: its final checkpoint is there
+            assert json.loads((t / "done.json").read_text())["step"] == max(steps)
+    for b in run.glob("bench/*/seed*/*"):
+        if not b.name.startswith("."):
+            assert (b / "results.json").is_file(), b
+    return hidden
+
+
+def comparable_report(run: Path) -> dict:
+    """report.json without what differs between two runs of the same inputs: clocks and timings."""
+    rep = json.loads((run / "report.json").read_text())
+    for k in ("started_utc", "invocation_utc", "timings_s", "elapsed_s", "stages_s"):
+        rep.pop(k)
+    return rep
+
+
+def test_experiment_killed_resumes_to_a_complete_report(synth_split_dir, tmp_path):
+    """A kill after the first stage output (the dataset) lands in training, a benchmark or the report;
+    --resume keeps what was done and completes the run: every number follows from the files, and the
+    report equals an uninterrupted run's (clocks and timings aside)."""
+    from icdc_ros.experiment.report import summarize_absolute, summarize_relative
+
+    run = tmp_path / "run"
+    args = experiment_args(synth_split_dir / "bags", run)
+    data = run / "data" / "homography" / "P1"
+    assert kill_during(args, (data / "report.json").exists, kill_delay("experiment", 5.0), tmp_path / "log")
+    check_experiment(run)
+    made = (data / "report.json").stat().st_mtime_ns
+    assert cli(args + ["--resume"]) == 0
+    hidden = check_experiment(run)
+    assert all(".tmp" in h for h in hidden), hidden  # at most what the killed writer left, never read
+    assert (data / "report.json").stat().st_mtime_ns == made  # the finished stage was kept
+    rep = json.loads((run / "report.json").read_text())
+    assert rep["complete"] and rep["test_place"] == "P2" and rep["bench_poses"] == "truth"
+    bench = run / "bench" / "silk_homography" / "seed0"
+    summary = {"relative": summarize_relative(json.loads((bench / "relative" / "results.json").read_text())),
+               "absolute": summarize_absolute(json.loads((bench / "absolute" / "results.json").read_text()))}
+    assert json.loads(json.dumps(summary, default=float)) == rep["methods"]["silk_homography"]["seeds"][0]
+    assert json.loads((run / "train" / "silk_homography" / "seed0" / "done.json").read_text())["step"] == 1
+    data_report = json.loads((data / "report.json").read_text())
+    assert rep["datasets"] == {"homography/P1": {k: data_report[k] for k in ("pairs", "intra", "cross", "drops")}}
+    whole = tmp_path / "whole"
+    assert cli(experiment_args(synth_split_dir / "bags", whole)) == 0
+    assert comparable_report(run) == comparable_report(whole)  # resumed = uninterrupted (clocks aside)
+
+
+def test_experiment_depth_of_a_trajectory_appears_whole(tmp_path, monkeypatch):
+    """The experiment's depth stage counts a trajectory as rendered by atomic_path's marker: render_bag
+    writes frame by frame (cam0/intrinsics.json after the first), so DIR/<traj> must not exist before
+    its last frame; a killed render's temporary is swept by the next one."""
+    from icdc_ros.experiment import orchestrate
+    from icdc_ros.nerf import render
+
+    out = tmp_path / "depth" / "P1_sunny"
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True, check=True).stdout.strip()
+    (out.parent / f".P1_sunny.tmp-{dead}-abc" / "cam0").mkdir(parents=True)  # a killed render's
+    seen = []
+
+    def frame_by_frame(nerf_dir, bag, root, frames, scale, overwrite):  # as render_bag writes
+        cam = root / "P1_sunny" / "cam0"
+        cam.mkdir(parents=True)
+        for k in range(3):
+            np.save(cam / f"{k}.npy", np.full((2, 3), k, np.float32))
+            (cam / "intrinsics.json").write_text("{}")
+            seen.append(out.exists())
+        return {"frames": 3}
+
+    monkeypatch.setattr(render, "render_bag", frame_by_frame)
+    assert orchestrate._render_whole(tmp_path / "nerf", tmp_path / "bag", out, 0.5) == {"frames": 3}
+    assert seen == [False, False, False]
+    assert sorted(p.name for p in (out / "cam0").iterdir()) == ["0.npy", "1.npy", "2.npy", "intrinsics.json"]
+    assert (out / ".icdc_output").is_file() and sorted(p.name for p in out.parent.iterdir()) == ["P1_sunny"]
+    assert float(np.load(out / "cam0" / "2.npy")[0, 0]) == 2.0
 
 
 def test_atomic_path_removes_dead_writers_temporaries_only(tmp_path):

@@ -138,8 +138,9 @@ def test_repository_root_and_cwd_ancestors_refused(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(InputError, match="it is a git repository"):  # not above the cwd, still refused
         check_output_path(repo, True)
-    with pytest.raises(InputError, match="git repository"):  # this project's checkout
-        check_output_path(REPO, True)
+    if (REPO / ".git").exists():  # this project's checkout (a source tarball has no .git)
+        with pytest.raises(InputError, match="git repository"):
+            check_output_path(REPO, True)
     assert (repo / ".git").is_dir() and (repo / "src").is_dir()
 
 

@@ -92,6 +92,20 @@ def test_core_never_imports_rclpy():
     assert not offenders
 
 
+def test_only_nodes_reach_the_ros_adapters():
+    """Outside icdc_ros/ros and icdc_ros/nodes no module imports icdc_ros.ros; outside nodes/ (and the CLI's
+    verb table, which names node modules) none imports icdc_ros.nodes: the core reaches ROS through nodes/ only."""
+    ros_users, node_users = [], []
+    for path in (REPO / "icdc_ros").rglob("*.py"):
+        rel = path.relative_to(REPO / "icdc_ros").parts
+        text = path.read_text()
+        if rel[0] not in ("ros", "nodes") and re.search(r"^\s*(import|from) icdc_ros\.ros\b", text, re.M):
+            ros_users.append(str(path))
+        if rel[0] != "nodes" and re.search(r"^\s*(import|from) icdc_ros\.nodes\b", text, re.M):
+            node_users.append(str(path))
+    assert not ros_users and not node_users, (ros_users, node_users)
+
+
 @pytest.mark.timeout(300)
 def test_colcon_build_installs_ros2_run_executables(tmp_path):
     colcon = VENV_BIN / "colcon"

@@ -85,12 +85,75 @@ def test_bad_pose_and_out_of_order_are_rejected():
 def test_index_is_bounded_by_space_not_time():
     idx = SpatialIndex(cell_m=2.0, cap=4)
     still = frames("A", [0.5] * 100)  # a car standing still for 20 s
-    assert sum(idx.add(f) for f in still) == 4 and idx.dropped == 96 and len(idx) == 4
+    evicted = [idx.add(f) for f in still]
+    assert sum(e is not None for e in evicted) == 96 and idx.evicted == 96 and len(idx) == 4
+    assert [f.name for f in idx] == [f.name for f in still[-4:]]  # the newest are kept
+    assert evicted[4] is still[0]  # the oldest goes first
+    other = frames("B", [0.5] * 4)  # another trajectory has a cap of its own in the same cell
+    assert all(idx.add(f) is None for f in other) and len(idx) == 8
     s = TrainingStream(TrainingRule(max_frames_per_cell=4))
     run(s, frames("A", np.r_[[0.5] * 100, np.arange(1, 200, 1.0)]))
-    assert len(s.frames["A"]) <= 4 * 101 and s.stats["dropped_cell_full"] >= 96
+    assert len(s.frames["A"]) <= 4 * 101 and s.stats["evicted_cell_full"] >= 96
     assert max(len(c) for c in s.frames["A"].cells.values()) == 4
     # a far-away earlier frame remains a partner however much time passes
     a_late = frames("B", [0.2], t0_s=1e5)
     pairs = run(s, a_late)
     assert any(q.startswith("A") for r, q in pairs)
+
+
+def looped(traj, loops, xs, y=0.0, period_s=60.0, t0_s=0.0):
+    """``loops`` passes of a trajectory over the same positions (stamps shifted per pass, as a looped
+    player sends them), each frame with a payload of its own (tiny image + depth)."""
+    out = []
+    for k in range(loops):
+        for f in frames(traj, xs, t0_s=t0_s + k * period_s, y=y):
+            out.append(StreamFrame(f.name, f.traj, f.stamp_ns, f.T_w_c,
+                                   (np.zeros((6, 8), np.uint8), np.full((6, 8), 5.0, np.float32))))
+    return out
+
+
+def held_bytes(stream):
+    return sum(a.nbytes for f in stream.held() for a in f.payload)
+
+
+def test_long_looped_stream_keeps_a_bounded_index():
+    """2000 frames: two trajectories looping 50 times over the same 40 m. The frames held (index,
+    references, open visits) stop growing once each cell holds its cap of the newest loops."""
+    xs = np.arange(0.0, 40.0, 2.0)
+    seq = [f for pair in zip(looped("A", 50, xs), looped("B", 50, xs + 0.3, y=0.4, t0_s=30.0)) for f in pair]
+    assert len(seq) == 2000
+    rule = TrainingRule(max_frames_per_cell=3)
+    s = TrainingStream(rule)
+    held, nbytes, pairs = [], [], 0
+    for k, f in enumerate(seq):
+        pairs += len(s.add(f))
+        if (k + 1) % 200 == 0:
+            held.append(len(s.held()))
+            nbytes.append(held_bytes(s))
+    cells = len(s.frames["A"].cells) + len(s.frames["B"].cells)
+    assert cells == 40  # 20 cells per trajectory
+    bound = 2 * cells * rule.max_frames_per_cell  # index, and references kept within their own cap
+    assert max(held) <= bound and held[-1] == held[4]  # flat after a few loops
+    assert nbytes[-1] == nbytes[4] == held[-1] * (48 + 4 * 48)
+    assert s.stats["evicted_cell_full"] == 2000 - cells * rule.max_frames_per_cell
+    assert max(len(c) for idx in s.frames.values() for c in idx.cells.values()) == 3
+    newest = {f.name for f in s.frames["A"]}
+    assert newest == {f.name for f in seq if f.traj == "A" and f.stamp_ns >= int(47 * 60e9)}
+    assert pairs > 0 and s.stats["frames"] == 2000
+
+
+def test_below_the_cap_pairs_equal_an_unbounded_index():
+    """A short stream (three loops of two trajectories, ≤ 3 frames per trajectory and cell): the same
+    pairs, in the same order, as an index that never evicts."""
+    rng = np.random.default_rng(5)
+    xs = np.cumsum(rng.uniform(2.0, 3.0, 15))  # at most one frame per 2 m cell and loop
+    seq = looped("A", 3, xs) + looped("B", 3, xs + 0.5, y=0.6, t0_s=500.0)
+    bounded = TrainingStream(TrainingRule(max_frames_per_cell=3))
+    unbounded = TrainingStream(TrainingRule(max_frames_per_cell=10 ** 9))
+    pb, pu = run(bounded, seq), run(unbounded, seq)
+    assert pb == pu and len(pb) > 50
+    assert bounded.stats["evicted_cell_full"] == bounded.stats["evicted_refs_cell_full"] == 0
+    # one loop more and the cap binds: the pairs differ (the check above can fail)
+    seq4 = looped("A", 4, xs) + looped("B", 4, xs + 0.5, y=0.6, t0_s=500.0)
+    b4, u4 = TrainingStream(TrainingRule(max_frames_per_cell=3)), TrainingStream(TrainingRule(max_frames_per_cell=10 ** 9))
+    assert run(b4, seq4) != run(u4, seq4) and b4.stats["evicted_cell_full"] > 0

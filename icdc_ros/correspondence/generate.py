@@ -24,8 +24,9 @@ from typing import Iterator
 import numpy as np
 
 from icdc_ros.correspondence.dataset import write_frame, write_pair
-from icdc_ros.correspondence.dense import ALPHA_PX, BETA_M
-from icdc_ros.correspondence.sources import SOURCES, Frame, HomographySource, PairResult, PairSource, make_source
+from icdc_ros.correspondence.dense import ALPHA_PX, BETA_M, dense_correspondences
+from icdc_ros.correspondence.sources import (SOURCES, DenseDepthSource, Frame, HomographySource, PairResult, PairSource,
+                                             make_source)
 from icdc_ros.data import bagio
 from icdc_ros.data.sync import TimeSynchronizer
 from icdc_ros.geometry.training_stream import StreamFrame, TrainingRule, TrainingStream
@@ -51,6 +52,13 @@ class CorrespondenceGenerator:
         self.drops: Counter = Counter()
         self.valid_ratio_sum = 0.0
         self.t0 = time.monotonic()
+
+    def warm_up(self) -> None:
+        """Compile the dense correspondence kernel now (numba, ~100 MB of code, once per process) so that a
+        node reaches its working memory and speed before frames arrive, not at its first pair."""
+        if isinstance(self.source, DenseDepthSource):
+            d, K = np.full((4, 4), 5.0, np.float32), np.array([[4.0, 0.0, 1.5], [0.0, 4.0, 1.5], [0.0, 0.0, 1.0]])
+            dense_correspondences(d, d, K, K, np.eye(4), np.eye(4), self.source.alpha_px, self.source.beta_m)
 
     def add(self, frame: Frame) -> list[GeneratedPair]:
         stream = self.streams.setdefault(frame.place, TrainingStream(self.rule))
@@ -100,7 +108,8 @@ class CorrespondenceGenerator:
         return {"source": self.source.name, "pairs": self.pairs, "intra": self.counts["intra"],
                 "cross": self.counts["cross"], "pairs_per_s": self.pairs / dt,
                 "mean_valid_ratio": self.valid_ratio_sum / max(self.pairs, 1), "drops": dict(self.drops),
-                "stream": dict(stream_stats), "rule": vars(self.rule)}
+                "stream": dict(stream_stats), "frames_held": sum(len(s.held()) for s in self.streams.values()),
+                "rule": vars(self.rule)}
 
 
 # --- frames from bags (the twin's input; the node gets the same from topics) -------------------------

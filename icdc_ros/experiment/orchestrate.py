@@ -14,7 +14,7 @@ from icdc_ros.experiment.config import METHODS, UNAVAILABLE, ExperimentConfig
 from icdc_ros.experiment.plots import plot_dataset_pair, plot_run_cdf
 from icdc_ros.experiment.report import (assign_gap_reductions, mean_spread, summarize_absolute, summarize_relative,
                                         write_report)
-from icdc_ros.utils import InputError, atomic_write_text, cpu_model, logger
+from icdc_ros.utils import OUTPUT_MARKER, InputError, atomic_path, atomic_write_text, cpu_model, logger
 
 
 def places_of(bags: list[Path]) -> dict[str, list[Path]]:
@@ -157,15 +157,15 @@ class Experiment:
         return out
 
     def depth_dir(self) -> Path:
-        from icdc_ros.nerf.render import render_bag
-
         out = self.run_dir / "depth"
         for place in self.train_places:
             nd = self.nerf_dir(place)
             for b in self.places[place]:
                 traj = bagio.bag_trajectory(b)
-                if not (out / traj / "cam0" / "intrinsics.json").is_file():
-                    self._timed("render_s", render_bag, nd, b, out, "all", self.cfg.render_scale, overwrite=True)
+                # atomic_path's marker: the trajectory was renamed into place whole (render_bag writes
+                # frame by frame, cam0/intrinsics.json after the first: no sign of a finished render)
+                if not (out / traj / OUTPUT_MARKER).is_file():
+                    self._timed("render_s", _render_whole, nd, b, out / traj, self.cfg.render_scale)
         return out
 
     def dataset(self, source: str, place: str) -> Path:
@@ -261,6 +261,8 @@ class Experiment:
     def _dataset_reports(self) -> dict:
         out = {}
         for f in sorted((self.run_dir / "data").glob("*/*/report.json")):
+            if f.parent.name.startswith(".") or f.parent.parent.name.startswith("."):
+                continue  # a dataset still (or never again) being written: its temporary sibling
             r = json.loads(f.read_text())
             out[f"{f.parent.parent.name}/{f.parent.name}"] = {k: r.get(k) for k in ("pairs", "intra", "cross", "drops")}
         return out
@@ -269,8 +271,24 @@ class Experiment:
         plot_run_cdf(self.run_dir, [m for m in per_method if "unavailable" not in per_method[m]],
                      f"relative pose on {self.test_place} (seed 0)")
         d = self.run_dir / "data" / "icdc"
-        if d.is_dir():
-            plot_dataset_pair(sorted(d.iterdir())[0], self.run_dir / "correspondences.png")
+        # not a dataset's temporary sibling (hidden: one being written, or a killed writer's)
+        datasets = sorted(p for p in d.iterdir() if not p.name.startswith(".")) if d.is_dir() else []
+        if datasets:
+            plot_dataset_pair(datasets[0], self.run_dir / "correspondences.png")
+
+
+def _render_whole(nerf_dir: Path, bag: Path, out: Path, scale: float) -> dict:
+    """Every frame's depth of ``bag`` rendered into a temporary sibling of ``out`` (DIR/<traj>), renamed
+    onto ``out`` when the last frame is written: a killed render leaves only a dead writer's temporary."""
+    from icdc_ros.nerf.render import render_bag
+
+    with atomic_path(out, "render-depth") as tmp:
+        tmp.mkdir()
+        res = render_bag(nerf_dir, bag, tmp, "all", scale, overwrite=True)  # → tmp/<traj>/<cam>/...
+        for p in (tmp / out.name).iterdir():
+            p.rename(tmp / p.name)
+        (tmp / out.name).rmdir()
+    return res
 
 
 def _torch_version() -> str:

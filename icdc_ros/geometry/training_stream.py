@@ -20,15 +20,21 @@ interleaved in any way). The rule:
 A visit is decided once it is closed: when B's newest frame is more than ``visit_gap_s`` past the
 visit's last frame, or at :meth:`TrainingStream.flush` (end of the stream). A closed visit depends only
 on its frames, so the pairs do not depend on how trajectories interleave; they come out in the order
-the visits close. Memory is bounded by space, not time: frames are kept in a grid per trajectory
-(``cell_m`` cells, at most ``max_frames_per_cell`` per cell; a frame arriving at a full cell is not
-indexed), so frames of a trajectory replayed long before stay available as partners.
+the visits close.
 
+Memory is bounded by space, not time: the frames (with their payloads, i.e. pixels) that later
+references may pair with are kept in a grid (``cell_m`` cells) holding at most ``max_frames_per_cell``
+frames **per trajectory per cell**; a trajectory's frame arriving at its full cell evicts that
+trajectory's oldest frame there (the references likewise). So a trajectory looping over the same
+streets keeps its newest loops, frames of a trajectory replayed long before stay partners until the
+same trajectory passes there again, and the memory is cells × trajectories × cap frames however long
+the stream runs. Below the cap nothing is evicted and the pairs are those of an unbounded index.
 Pure geometry (no rclpy, no I/O): a frame carries an opaque ``payload`` that the caller gets back
 with each pair.
 """
 from __future__ import annotations
 
+import itertools
 from collections import defaultdict
 from dataclasses import dataclass, field
 from typing import Any, Iterator
@@ -49,7 +55,7 @@ class TrainingRule:
     visit_gap_s: float = 5.0
     min_intra_baseline_m: float = 1.0
     cell_m: float = 2.0
-    max_frames_per_cell: int = 32
+    max_frames_per_cell: int = 4  # per trajectory per cell: one frame per 2 m cell and loop at usual speeds
 
 
 @dataclass(frozen=True)
@@ -81,23 +87,28 @@ class _Visit:
 
 
 class SpatialIndex:
-    """Frames in a grid of ``cell_m`` cells with at most ``cap`` frames per cell (first come, kept)."""
+    """Frames in a grid of ``cell_m`` cells, at most ``cap`` per trajectory per cell (the oldest evicted)."""
 
     def __init__(self, cell_m: float, cap: int):
+        if int(cap) < 1:
+            raise ValueError(f"max_frames_per_cell must be >= 1, got {cap}")
         self.cell_m, self.cap = float(cell_m), int(cap)
         self.cells: dict[tuple[int, int, int], list[StreamFrame]] = defaultdict(list)
-        self.dropped = 0
+        self.evicted = 0
 
     def _key(self, c: np.ndarray) -> tuple[int, int, int]:
         return tuple(np.floor(np.asarray(c) / self.cell_m).astype(int))
 
-    def add(self, f: StreamFrame) -> bool:
+    def add(self, f: StreamFrame) -> StreamFrame | None:
+        """Index ``f``; returns the frame it evicted (its trajectory's oldest in the cell), if any."""
         cell = self.cells[self._key(f.center)]
-        if len(cell) >= self.cap:
-            self.dropped += 1
-            return False
+        same = [k for k, g in enumerate(cell) if g.traj == f.traj]
+        out = None
+        if len(same) >= self.cap:
+            out = cell.pop(same[0])  # cells keep arrival order, so this is the oldest
+            self.evicted += 1
         cell.append(f)
-        return True
+        return out
 
     def within(self, c: np.ndarray, radius_m: float) -> Iterator[StreamFrame]:
         lo, hi = self._key(c - radius_m), self._key(c + radius_m)
@@ -111,12 +122,17 @@ class SpatialIndex:
     def __len__(self) -> int:
         return sum(map(len, self.cells.values()))
 
+    def __iter__(self) -> Iterator[StreamFrame]:
+        for cell in self.cells.values():
+            yield from cell
+
 
 class TrainingStream:
     """Incremental training-pair selection for the trajectories of one place (see module docstring).
 
     ``add(frame)`` → list of (reference, query) ``StreamFrame`` pairs decided by this frame;
-    ``flush()`` → the pairs of all visits still open. Counters in ``stats``.
+    ``flush()`` → the pairs of all visits still open. Counters in ``stats``; :meth:`held` → the frames
+    (and so payloads) the stream keeps.
     """
 
     def __init__(self, rule: TrainingRule | None = None):
@@ -193,21 +209,20 @@ class TrainingStream:
         self.stats["frames"] += 1
         self._latest_ns[frame.traj] = frame.stamp_ns
         index = self.frames.setdefault(frame.traj, SpatialIndex(r.cell_m, r.max_frames_per_cell))
-        indexed = index.add(frame)
-        if not indexed:
-            self.stats["dropped_cell_full"] += 1
+        if index.add(frame) is not None:
+            self.stats["evicted_cell_full"] += 1
         # 1. as a query frame: extend the visits of the references near it
-        if indexed:
-            for ref in self.refs.within(frame.center, r.max_distance_m):
-                if self._covisible(ref, frame):
-                    self._extend(ref, frame)
+        for ref in self.refs.within(frame.center, r.max_distance_m):
+            if self._covisible(ref, frame):
+                self._extend(ref, frame)
         # 2. is it a reference? then collect its visits among the frames already indexed (itself included)
         last = self._last_ref.get(frame.traj)
         if last is None or np.linalg.norm(frame.center - last) >= r.ref_spacing_m:
             self._last_ref[frame.traj] = frame.center
             self.stats["references"] += 1
             self.last_was_reference = True
-            self.refs.add(frame)
+            if self.refs.add(frame) is not None:
+                self.stats["evicted_refs_cell_full"] += 1
             for idx in self.frames.values():
                 near = sorted((f for f in idx.within(frame.center, r.max_distance_m) if self._covisible(frame, f)),
                               key=lambda f: f.stamp_ns)
@@ -215,6 +230,14 @@ class TrainingStream:
                     self._extend(frame, f)
             return [p for traj in sorted(self._open) for p in self._close_ready(traj)]
         return self._close_ready(frame.traj)
+
+    def held(self) -> list[StreamFrame]:
+        """The distinct frames the stream keeps (indexed, references, in open visits): what its memory is."""
+        seen: dict[str, StreamFrame] = {}
+        for f in itertools.chain(*self.frames.values(), self.refs,
+                                 (g for vs in self._open.values() for v in vs for g in (v.ref, *v.frames))):
+            seen.setdefault(f.name, f)
+        return list(seen.values())
 
     def flush(self) -> list[tuple[StreamFrame, StreamFrame]]:
         """End of stream: decide every open visit (in trajectory then opening order)."""

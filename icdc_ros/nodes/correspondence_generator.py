@@ -73,7 +73,7 @@ PARAMS = {
     "min_intra_baseline_m": Param(_R.min_intra_baseline_m, "intra pairs closer than this are near-duplicates (m)",
                                   read_only=True),
     "cell_m": Param(_R.cell_m, "spatial index cell size (m)", read_only=True),
-    "max_frames_per_cell": Param(_R.max_frames_per_cell, "frames kept per cell (memory bounded by space)", read_only=True),
+    "max_frames_per_cell": Param(_R.max_frames_per_cell, "frames kept per trajectory per cell, the oldest evicted (memory bounded by space)", read_only=True),
     "flush_idle_s": Param(2.0, "decide open visits after this long without frames (<= 0: only at shutdown)"),
     "qos_depth": Param(30, "keep-last depth of the subscriptions", read_only=True, check=at_least(1)),
     "diagnostics_period_s": Param(2.0, "period of the /diagnostics status", check=above(0.0)),
@@ -112,6 +112,7 @@ class CorrespondenceGeneratorNode(Node):
         edges = None if p["source_name"] == "truth" else (float(p["edge_ratio"]) or None)
         self.gen = CorrespondenceGenerator(p["output_dir"], DenseDepthSource(
             p["source_name"], None, p["alpha_px"], p["beta_m"], edge_ratio=edges), rule)
+        self.gen.warm_up()  # the kernel's one-time compile happens before the stream, not at its first pair
         self.places: dict[str, str] = {}
         for e in p["places"]:
             traj, _, place = str(e).partition("=")
@@ -221,7 +222,7 @@ class CorrespondenceGeneratorNode(Node):
         values = {"frames": self.frames_in, "pairs": r["pairs"], "intra": r["intra"], "cross": r["cross"],
                   "pairs_per_s": f"{r['pairs_per_s']:.2f}", "valid_ratio": f"{r['mean_valid_ratio']:.3f}",
                   "pair_drops": json.dumps(r["drops"]), "sync_drops": sync_drops, "errors": json.dumps(self.errors),
-                  "index_drops": r["stream"].get("dropped_cell_full", 0)}
+                  "index_evictions": r["stream"].get("evicted_cell_full", 0), "frames_held": r["frames_held"]}
         level = (ERROR if any(k != UNMATCHED for k in self.errors) else
                  WARN if (r["drops"] or not self.syncs or self.errors) else OK)
         self.diagnostics.publish(level, "no trajectories configured" if not self.syncs else

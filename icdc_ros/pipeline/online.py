@@ -59,4 +59,6 @@ def run_online_graph(train_bags: list[Path], query_bag: Path, map_bags: list[Pat
                             "map_bags": list(map(str, map_bags)), "poses_files": list(map(str, poses_files)),
                             "nerf_dir_for": {k: str(v) for k, v in nerf_dir_for.items()}, "r2d2_weights": str(r2d2_weights)}
         result = json.loads(json.dumps(result, default=jsonable).replace(str(tmp), str(out_dir)))
+        # the summary goes in with the rest: a killed process leaves the whole directory or none of it
+        (tmp / "online.json").write_text(json.dumps(result, indent=1) + "\n")
     return result
