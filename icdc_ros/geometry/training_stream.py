@@ -55,7 +55,7 @@ class TrainingRule:
     visit_gap_s: float = 5.0
     min_intra_baseline_m: float = 1.0
     cell_m: float = 2.0
-    max_frames_per_cell: int = 4  # per trajectory per cell: one frame per 2 m cell and loop at usual speeds
+    max_frames_per_cell: int = 4  # per trajectory per cell: ~ the newest 4 loops at driving speed
 
 
 @dataclass(frozen=True)
