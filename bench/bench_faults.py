@@ -22,6 +22,7 @@ import datetime
 import json
 import os
 import shutil
+import importlib.util
 import subprocess
 import sys
 import tempfile
@@ -31,11 +32,20 @@ from pathlib import Path
 import numpy as np
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "test"))
-import test_kill_resume as kr  # noqa: E402  (the kill helper and the output checks)
+from icdc_ros.utils import cpu_model, load_weights_only
 
-from icdc_ros.utils import cpu_model, load_weights_only  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _load_test_module(name: str):
+    """A module of test/ by file (the kill helper and the output checks live with their tests)."""
+    spec = importlib.util.spec_from_file_location(name, REPO / "test" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+kr = _load_test_module("test_kill_resume")
 
 BAGS = [REPO / "bags" / "P1" / "P1_sunny", REPO / "bags" / "P1" / "P1_dusk"]
 

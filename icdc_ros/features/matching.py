@@ -34,7 +34,7 @@ def mutual_nn_match(desc0: torch.Tensor, desc1: torch.Tensor, ratio: float | Non
     top0, nn0 = sim.topk(k, dim=2)  # best (and second best) in image 1 for each point of image 0
     best = top0[..., 0]
     # mutual check: point i of image 0 is its nearest neighbour's best too, i.e. it attains that column's
-    # maximum (a max over dim 1 is ~13x faster than an argmax over it on the CPU); should two rows tie
+    # maximum (a max over dim 1 is much faster than an argmax over it on the CPU, bench/RESULTS_matching.md); should two rows tie
     # there, the lower index keeps the match, so matches stay one-to-one
     keep = best >= torch.gather(sim.amax(dim=1), 1, nn0[..., 0])
     ids0 = torch.arange(n0, device=sim.device)[None].expand(B, -1)

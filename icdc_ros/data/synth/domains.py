@@ -104,9 +104,6 @@ class Preset:
     gnss_fraction: float = 0.22
     depth_bits: int = 23  # float32 mantissa bits kept in the depth truth (23 = exact float32)
 
-    def trajectory_names(self) -> list[str]:
-        return [f"{p.name}_{t.domain}" for p in self.places for t in p.trajectories]
-
 
 PRESETS: dict[str, Preset] = {p.name: p for p in (
     # the committed sample: 3 places × 3 trajectories, 200×100, 50 frames at 5 Hz over ~110 m; depth
