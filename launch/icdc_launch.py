@@ -17,7 +17,7 @@ PACKAGE = "icdc_ros"
 CONFIG = Path(__file__).resolve().parent.parent / "config"
 NODES = ("bag_player", "depth_renderer", "correspondence_generator", "extractor_trainer", "localizer")
 # nodes that subscribe sensor streams (images, depth, camera_info, poses) and so take qos_profile
-STREAM_NODES = ("depth_renderer", "correspondence_generator", "localizer")
+STREAM_NODES = ("depth_renderer", "correspondence_generator", "localizer", "live_view")
 
 
 def params_file(node: str) -> Path:

@@ -107,10 +107,11 @@ def test_graph_and_each_node_have_a_launch_file():
 
 @pytest.mark.parametrize("path", launch_files(), ids=lambda p: p.name)
 def test_launch_file_describes_installed_nodes(stand_ins, path):
-    from icdc_ros.nodes import bag_player, correspondence_generator, depth_renderer, extractor_trainer, localizer
+    from icdc_ros.nodes import (bag_player, correspondence_generator, depth_renderer, extractor_trainer, live_view,
+                                localizer)
 
     tables = {m.NODE_NAME: m.PARAMS for m in (bag_player, correspondence_generator, depth_renderer,
-                                                extractor_trainer, localizer)}
+                                                extractor_trainer, live_view, localizer)}
     scripts = console_scripts()
     nodes, declared = describe(path)
     expected = NODES if path.name == "icdc_graph.launch.py" else [path.name.split(".")[0]]
