@@ -181,6 +181,14 @@ def write_output_marker(directory: Path, kind: str | None = None) -> None:
         f"{kind or 'icdc_ros'}\nwritten by icdc_ros; `--overwrite` may replace this directory\n", encoding="utf-8")
 
 
+def remove_leftovers(directory: Path, pattern: str) -> None:
+    """Remove the files matching ``pattern`` in ``directory`` that an interrupted writer left (e.g. hidden
+    ``atomic_write_bytes`` temporaries), for callers that own the directory, so none is being written."""
+    for p in Path(directory).glob(pattern):
+        p.unlink(missing_ok=True)
+        logger.info("removed %s (left by an interrupted run)", p)
+
+
 def _pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)

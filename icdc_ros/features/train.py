@@ -48,7 +48,7 @@ from icdc_ros.features.losses import ICDCLoss, R2D2LossConfig
 from icdc_ros.features.r2d2 import R2D2Net, load_r2d2
 from icdc_ros.features.registry import R2D2_DEFAULT_WEIGHTS
 from icdc_ros.features.silk import SiLKLoss, SiLKLossConfig, SiLKNet, arch_dict, load_silk
-from icdc_ros.utils import InputError, atomic_write_bytes, load_weights_only, logger
+from icdc_ros.utils import InputError, atomic_write_bytes, load_weights_only, logger, remove_leftovers
 
 EXTRACTORS = ("r2d2", "silk")
 PRECISIONS = ("auto", "fp32", "bf16")
@@ -190,7 +190,7 @@ class Trainer:
         if latest.exists() and not (resume or overwrite):
             raise InputError(f"{self.out_dir} already holds checkpoints; pass --resume to continue or --overwrite")
         if self.rank == 0:
-            remove_stale_temporaries(self.out_dir)
+            remove_leftovers(self.out_dir, ".*.pt.*.tmp")  # checkpoint temporaries; one run owns the directory
         self.net = build_model(self.cfg, self.device)
         self.loss_fn = build_loss(self.cfg).to(self.device)
         params = [p for p in self.net.parameters() if p.requires_grad]
@@ -400,14 +400,6 @@ class Trainer:
             dist.all_reduce(flag, op=dist.ReduceOp.MAX)
             over = bool(flag.item())
         return over
-
-
-def remove_stale_temporaries(out_dir: Path) -> None:
-    """Remove the hidden checkpoint temporaries (``.latest.pt.*.tmp``, ``.step_<N>.pt.*.tmp``) a killed
-    run left in ``out_dir``: one training run owns a checkpoint directory, so none is being written."""
-    for p in Path(out_dir).glob(".*.pt.*.tmp"):
-        p.unlink(missing_ok=True)
-        logger.info("removed %s (left by an interrupted run)", p)
 
 
 def _plain(d):

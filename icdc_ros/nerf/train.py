@@ -40,7 +40,7 @@ from icdc_ros.nerf.inputs import (Frames, bag_digest, find_model, load_frames, m
 from icdc_ros.nerf.normalize import SceneTransform, camera_rays, drop_far_points, fit_transform, share_inside_box
 from icdc_ros.nerf.sampler import OccupancyGrid, distortion_loss, interlevel_loss, render_batched, render_rays
 from icdc_ros.nerf.stereo import stereo_depth_points
-from icdc_ros.utils import InputError, load_weights_only, logger
+from icdc_ros.utils import InputError, load_weights_only, logger, remove_leftovers
 
 
 # --- rays --------------------------------------------------------------------------------------------
@@ -375,14 +375,6 @@ def train_block(cfg: NerfConfig, fr: Frames, blk: Block, held_out: set[int], min
                              for x in runs_log))
 
 
-def remove_stale_temporaries(out_dir: Path, block: str) -> None:
-    """Remove the hidden temporaries (``.block_<k>.*.tmp``) a killed writer of this block's files left
-    behind. Only this block's: shards of one trajectory train different blocks in the same directory."""
-    for p in Path(out_dir).glob(f".{block}.*.tmp"):
-        p.unlink(missing_ok=True)
-        logger.info("removed %s (left by an interrupted run)", p)
-
-
 def blk_frames(fr: Frames, cam0_idx: list[int]) -> list[int]:
     """Frame indices (both cameras) whose stamp is that of one of the given cam0 frames."""
     c0 = fr.cam0_index()
@@ -457,7 +449,7 @@ def train(bags: list[Path], map_dir: Path, out: Path, cfg: NerfConfig, minutes: 
     for j, (fr, b, held, prov, tdir, bag) in enumerate(jobs):
         if j % shard[1] != shard[0]:
             continue
-        remove_stale_temporaries(tdir, b.name)
+        remove_leftovers(tdir, f".{b.name}.*.tmp")  # this block's only: shards train other blocks here
         path = tdir / f"{b.name}.json"
         if path.is_file():
             old = mf.read_json(path, "block manifest")

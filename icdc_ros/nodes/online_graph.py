@@ -83,6 +83,7 @@ def spin_graph(trajs: dict[str, Path], query_bag: Path, map_bags: list[Path], ne
             bags=[str(b) for b in trajs.values()], rate=0.0, topics=TRAIN_TOPICS, poses_file=str(tmp / "poses_train.txt"),
             qos_depth=30, wait_for_subscribers=8 * len(trajs), progress_period_s=10.0))
         nodes += [*renderers, gen, loc, rec, player]
+        errors = [e for r in renderers for e in r.errors] + loc.errors + player.errors
         if cfg.view or cfg.view_record:  # watching only: it subscribes, never publishes into the graph
             from icdc_ros.nodes.live_view import LiveViewNode
 
@@ -90,10 +91,7 @@ def spin_graph(trajs: dict[str, Path], query_bag: Path, map_bags: list[Path], ne
                 port=int(cfg.view_port) if cfg.view else -1, record=cfg.view_record, trajectories=[*trajs, QUERY_NS],
                 qos_profile="reliable"))
             nodes.append(view)
-            errors_view = list(view.errors)
-        else:
-            errors_view = []
-        errors = [e for r in renderers for e in r.errors] + loc.errors + player.errors + errors_view
+            errors += view.errors
         if errors:
             raise InputError("; ".join(errors))
         coord_node = Node("pipeline_coordinator")
