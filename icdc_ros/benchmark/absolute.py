@@ -44,7 +44,9 @@ def main(bags: list[Path], poses: str, out: Path, extractor: str = DEFAULT_EXTRA
          retrieval: str = "truth", global_descriptor: str = "thumbnail", k: int = 10, max_keypoints: int = 2048,
          map_every: int = 2, query_every: int = 1, cfg: PoseConfig | None = None, overwrite: bool = False,
          extractor_options: dict | str | None = None,
-         ex: Extractor | None = None) -> dict:
+         ex: Extractor | None = None, reference_maps: dict | None = None) -> dict:
+    """``reference_maps``: a dict shared by calls that differ only in ``retrieval`` (the experiment runs both
+    retrievals with one network): each reference trajectory's map is triangulated once and reused."""
     out = Path(out)
     check_output_path(out, overwrite, "benchmark")
     if retrieval not in RETRIEVALS:
@@ -65,7 +67,12 @@ def main(bags: list[Path], poses: str, out: Path, extractor: str = DEFAULT_EXTRA
     errors, hloc_errors, per_query, maps, recalls = {}, {}, [], {}, []
     for ref in trajs:
         mt = ref.subset(in_map[ref.traj])
-        m, _ = build_reference_map(mt, mt.T_w_c, ex, nid, map_cfg)
+        if reference_maps is not None and ref.traj in reference_maps:
+            m = reference_maps[ref.traj]
+        else:
+            m, _ = build_reference_map(mt, mt.T_w_c, ex, nid, map_cfg)
+            if reference_maps is not None:
+                reference_maps[ref.traj] = m
         maps[ref.traj] = {"images": len(m), "points3D": len(m.points), "observations": m.num_observations}
         if m.num_observations == 0:
             logger.warning("reference map %s is empty: every query counts as not localized", ref.traj)

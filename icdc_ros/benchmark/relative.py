@@ -71,15 +71,16 @@ def load_benchmark_trajectories(bags: list[Path], poses: str) -> tuple[list[Traj
 
 def evaluate_pair(fa: dict, fb: dict, Ka: np.ndarray, Kb: np.ndarray, T_gt: np.ndarray, estimator: str,
                   threshold_px: float, seed: int, ratio: float | None, sizes=None) -> dict:
-    """One image pair → dict(R, t, matches, inliers, rotation/translation/max error deg, reason)."""
+    """One image pair → dict(keypoints0/1, matches, inliers, R, t, rotation/translation/max error deg, reason)."""
+    counts = {"keypoints0": int(len(fa["keypoints"])), "keypoints1": int(len(fb["keypoints"]))}
     if len(fa["keypoints"]) == 0 or len(fb["keypoints"]) == 0:
-        return {"matches": 0, "inliers": 0, "error_deg": FAILED_DEG, "rotation_error_deg": FAILED_DEG,
+        return {**counts, "matches": 0, "inliers": 0, "error_deg": FAILED_DEG, "rotation_error_deg": FAILED_DEG,
                 "translation_error_deg": FAILED_DEG, "ok": False, "reason": "an image has no features"}
     m0, _ = match_numpy(fa["descriptors"], fb["descriptors"], ratio=ratio)
     idx = np.flatnonzero(m0 >= 0)
     res = estimate_relative_pose(fa["keypoints"][idx], fb["keypoints"][m0[idx]], Ka, Kb, estimator,
                                  threshold_px, seed, sizes)
-    out = {"matches": int(len(idx)), "inliers": res.num_inliers, "ok": res.ok, "reason": res.reason}
+    out = {**counts, "matches": int(len(idx)), "inliers": res.num_inliers, "ok": res.ok, "reason": res.reason}
     if res.ok:
         er = float(rotation_error_deg(res.R, T_gt[:3, :3]))
         if np.linalg.norm(T_gt[:3, 3]) < 1e-6:

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from icdc_ros.experiment.config import METHODS, ExperimentConfig
 from icdc_ros.experiment.orchestrate import Experiment
+from icdc_ros.features.registry import KEYPOINT_RULES
 from icdc_ros.features.weights import WEIGHTS_HELP
 from icdc_ros.utils import InputError, check_output_path, logger, write_output_marker
 
@@ -27,7 +28,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--silk-steps", type=int, default=d.silk_steps)
     p.add_argument("--batch", type=int, default=None)
     p.add_argument("--crop", type=int, default=None)
-    p.add_argument("--max-keypoints", type=int, default=d.max_keypoints)
+    p.add_argument("--max-keypoints", type=int, default=d.max_keypoints, help="keypoints per image, every network")
+    p.add_argument("--keypoint-rule", default=d.keypoint_rule, choices=KEYPOINT_RULES,
+                   help="top-k: every network its k best local maxima, detection thresholds at 0 (the same count "
+                        "for all); thresholds: each network's own detection thresholds, then at most k")
     p.add_argument("--r2d2-options", default=json.dumps(d.r2d2_options), help="JSON R2D2 pyramid options")
     p.add_argument("--bench-poses", default=d.bench_poses, choices=("auto", "truth", "map"))
     p.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
@@ -64,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
                            r2d2_weights=args.r2d2_weights, nerf_root=args.nerf, nerf_minutes=args.nerf_minutes,
                            nerf_config=nerf_config,
                            render_scale=args.render_scale, r2d2_steps=args.r2d2_steps, silk_steps=args.silk_steps,
-                           batch=args.batch, crop=args.crop, max_keypoints=args.max_keypoints,
+                           batch=args.batch, crop=args.crop, max_keypoints=args.max_keypoints, keypoint_rule=args.keypoint_rule,
                            r2d2_options=r2d2_options, bench_poses=args.bench_poses, threads=args.threads)
     root = Path(args.bags[0]) if len(args.bags) == 1 and Path(args.bags[0]).is_dir() else None
     out.mkdir(parents=True, exist_ok=True)

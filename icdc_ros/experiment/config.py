@@ -40,7 +40,8 @@ class ExperimentConfig:
     batch: int | None = None               # None: the trainer's device default
     crop: int | None = None
     lr: float = 1e-4
-    max_keypoints: int = 1024
+    max_keypoints: int = 1024              # per image, every network (keypoint_rule)
+    keypoint_rule: str = "top-k"           # features.registry.KEYPOINT_RULES
     r2d2_options: dict = field(default_factory=lambda: {"min_size": 64})  # pyramid on 200-px images
     bench_poses: str = "auto"              # truth | map | auto (truth when the bags have it)
     threads: int = 0                       # torch intra-op threads (0: leave as is)

@@ -37,32 +37,46 @@ def has_truth(bag: Path) -> bool:
 
 def evaluate_method(name: str, extractor: str, weights: str | Path | None, test_bags: list[Path], poses: str,
                     out: Path, seed: int, max_keypoints: int = 1024, extractor_options: dict | None = None,
-                    resume: bool = True, ex=None) -> dict:
-    """Relative + absolute benchmark of one network on the test place → ``out/{relative,absolute}/`` and
-    the per-method summary of report.json (features are extracted once for both benchmarks; pass a
-    ``CachedExtractor`` as ``ex`` to share them across seeds of the same weights)."""
+                    resume: bool = True, ex=None, keypoint_rule: str = "top-k") -> dict:
+    """Relative + absolute benchmarks of one network on the test place → ``out/{relative,absolute,
+    absolute_global}/`` and the per-method summary of report.json. Absolute pose runs twice on the same
+    reference maps: ``absolute`` retrieves by the query's true pose (an oracle), ``absolute_global`` by the
+    global descriptor (the headline, as the paper's NetVLAD). Every network keeps ``max_keypoints`` under
+    ``keypoint_rule`` (``features.registry.KEYPOINT_RULES``). Features are extracted once for all three;
+    pass a ``CachedExtractor`` as ``ex`` to share them across seeds of the same weights (it must have been
+    built with ``benchmark_options(extractor, options, keypoint_rule)``)."""
     from icdc_ros.benchmark import absolute, relative
     from icdc_ros.features.registry import CachedExtractor, make_extractor
 
     out = Path(out)
-    opts = extractor_options if extractor == "r2d2" else {}
-    results = {}
-    for kind, mod in (("relative", relative), ("absolute", absolute)):
+    opts = benchmark_options(extractor, extractor_options, keypoint_rule)
+    results, maps = {}, {}
+    for kind in ("relative", "absolute", "absolute_global"):
         f = out / kind / "results.json"
         if not (resume and f.is_file()):
             if ex is None:
                 ex = CachedExtractor(make_extractor(extractor, weights, max_keypoints, opts))
             t0 = time.time()
+            w = str(weights) if weights else None
             if kind == "relative":
-                mod.main(test_bags, poses, out / kind, extractor, str(weights) if weights else None, max_keypoints,
-                         seed=seed, overwrite=True, extractor_options=opts, ex=ex)
+                relative.main(test_bags, poses, out / kind, extractor, w, max_keypoints, seed=seed, overwrite=True,
+                              extractor_options=opts, ex=ex)
             else:
-                mod.main(test_bags, poses, out / kind, extractor, str(weights) if weights else None,
-                         max_keypoints=max_keypoints, overwrite=True, extractor_options=opts, ex=ex,
-                         cfg=_pose_config(seed))
+                absolute.main(test_bags, poses, out / kind, extractor, w, max_keypoints=max_keypoints, overwrite=True,
+                              retrieval="truth" if kind == "absolute" else "global", extractor_options=opts, ex=ex,
+                              cfg=_pose_config(seed), reference_maps=maps)
             logger.info("%s seed %d: %s benchmark in %.0f s", name, seed, kind, time.time() - t0)
         results[kind] = json.loads(f.read_text())
-    return {"relative": summarize_relative(results["relative"]), "absolute": summarize_absolute(results["absolute"])}
+    return {"relative": summarize_relative(results["relative"]), "absolute": summarize_absolute(results["absolute"]),
+            "absolute_global": summarize_absolute(results["absolute_global"])}
+
+
+def benchmark_options(extractor: str, options: dict | None, keypoint_rule: str) -> dict:
+    """The extractor options every benchmark of the experiment and the main job uses: ``options`` (R2D2's
+    pyramid only; other families take none) under ``keypoint_rule``."""
+    from icdc_ros.features.registry import keypoint_rule_options
+
+    return keypoint_rule_options(extractor, options if extractor == "r2d2" else {}, keypoint_rule)
 
 
 def _pose_config(seed: int):
@@ -213,11 +227,13 @@ class Experiment:
             from icdc_ros.features.registry import CachedExtractor, make_extractor
 
             if self._default_ex is None:
-                self._default_ex = CachedExtractor(make_extractor(extractor, weights, self.cfg.max_keypoints,
-                                                                  self.cfg.r2d2_options))
+                self._default_ex = CachedExtractor(make_extractor(
+                    extractor, weights, self.cfg.max_keypoints,
+                    benchmark_options(extractor, self.cfg.r2d2_options, self.cfg.keypoint_rule)))
             ex = self._default_ex
         return self._timed("benchmark_s", evaluate_method, method, extractor, weights, self.places[self.test_place],
-                           poses, out, seed, self.cfg.max_keypoints, self.cfg.r2d2_options, ex=ex)
+                           poses, out, seed, self.cfg.max_keypoints, self.cfg.r2d2_options, ex=ex,
+                           keypoint_rule=self.cfg.keypoint_rule)
 
     def run(self) -> dict:
         """Every method × seed; the report is rewritten after each method (pending ones are listed), so an

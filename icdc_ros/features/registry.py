@@ -80,6 +80,37 @@ def build_extractor(name: str, weights: str | Path | None = None, max_keypoints:
     return REGISTRY[name].factory(weights=weights, max_keypoints=max_keypoints, device=device, **options)
 
 
+# The benchmarks' keypoint rules (issue: every network the same number of keypoints on the same images).
+#   top-k:      each network keeps its k best-scoring local maxima with its detection thresholds at zero,
+#               so every network reaches k wherever it has k local maxima (the reports give the mean
+#               it reached); networks differ in where they detect, never in how many.
+#   thresholds: each network's own detection thresholds (R2D2: reliability and repeatability 0.7),
+#               then at most k — the count is the network's (what naver/r2d2's extract.py does).
+KEYPOINT_RULES = ("top-k", "thresholds")
+_R2D2_ZERO = {"reliability_thr": 0.0, "repeatability_thr": 0.0}
+_ZERO_THRESHOLDS = {"r2d2": _R2D2_ZERO, "r2d2_default": _R2D2_ZERO, "silk": {"min_score": 0.0},
+                    "sift": {"contrast_threshold": 0.0}}
+
+
+def keypoint_rule_options(extractor: str, options: dict | None, rule: str = "top-k") -> dict:
+    """``options`` of ``extractor`` under a benchmark keypoint rule (``KEYPOINT_RULES``): ``top-k`` sets
+    the detection thresholds to zero (an explicit threshold in ``options`` is refused: it would break the
+    rule), ``thresholds`` keeps them."""
+    if rule not in KEYPOINT_RULES:
+        raise InputError(f"unknown keypoint rule {rule!r}; known: {', '.join(KEYPOINT_RULES)}")
+    opts = dict(options or {})
+    if rule == "thresholds":
+        return opts
+    zero = _ZERO_THRESHOLDS.get(extractor)
+    if zero is None:
+        raise InputError(f"keypoint rule top-k: no detection thresholds known for extractor {extractor!r}")
+    clash = {k: opts[k] for k in zero if k in opts and opts[k] != zero[k]}
+    if clash:
+        raise InputError(f"keypoint rule top-k sets the detection thresholds to 0; options {clash} contradict it "
+                         "(use --keypoint-rule thresholds to keep a network's own thresholds)")
+    return opts | zero
+
+
 class CachedExtractor:
     """An extractor whose ``extract``/``describe`` results are memoised by image content (and keypoints):
     the experiment's relative and absolute benchmarks see the same test images with the same network."""

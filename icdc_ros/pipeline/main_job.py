@@ -41,6 +41,7 @@ class MainJobOptions:
     nerf_config: str = ""                  # JSON NerfConfig overrides
     online_config: str = ""                # JSON OnlineConfig overrides
     max_keypoints: int = 1024
+    keypoint_rule: str = "top-k"           # the benchmarks' rule (features.registry.KEYPOINT_RULES)
     r2d2_options: str = '{"min_size": 64}'  # JSON
     view: dict = field(default_factory=dict)  # live-view OnlineConfig keys (view, view_port, view_record)
 
@@ -83,7 +84,8 @@ def run_main_job(opts: MainJobOptions, repo: Path, run_graph: Callable[..., dict
         cfg = ExperimentConfig(methods=("r2d2_default", "r2d2_icdc"), seeds=1, test_place=opts.test_place,
                                r2d2_weights=str(opts.r2d2_weights) if opts.r2d2_weights else None,
                                nerf_root=str(opts.nerf) if opts.nerf else None, nerf_minutes=opts.nerf_minutes,
-                               nerf_config=nerf_config, max_keypoints=opts.max_keypoints, r2d2_options=r2d2_options)
+                               nerf_config=nerf_config, max_keypoints=opts.max_keypoints, r2d2_options=r2d2_options,
+                               keypoint_rule=opts.keypoint_rule)
         run_dir.mkdir(parents=True)
         exp = Experiment(bags, run_dir, cfg, opts.bags if opts.bags.is_dir() else None)
         threads = int(os.environ.get("ICDC_TORCH_THREADS", os.cpu_count() or 1))
@@ -142,8 +144,9 @@ def run_main_job(opts: MainJobOptions, repo: Path, run_graph: Callable[..., dict
                 ok = False
                 continue
             run = stage("benchmark_s", evaluate_method, m, "r2d2", w, test_bags, poses_for_bench,
-                        run_dir / "bench" / m / "seed0", 0, opts.max_keypoints, r2d2_options)
-            methods[m] = {**mean_spread([run]), "family": "r2d2", "weights": str(w)}
+                        run_dir / "bench" / m / "seed0", 0, opts.max_keypoints, r2d2_options,
+                        keypoint_rule=opts.keypoint_rule)
+            methods[m] = {**mean_spread([run]), "seeds": [run], "family": "r2d2", "weights": str(w)}
         assign_gap_reductions(methods)
         plot_run_cdf(run_dir, [m for m in methods if "relative" in methods[m]], f"relative pose on {exp.test_place}")
         if (run_dir / "online" / "correspondences").is_dir():

@@ -62,7 +62,7 @@ class TrajectoryTruth:
 
 
 def plan_trajectory(preset: Preset, place: Place, pidx: int, tidx: int, domain: Domain, extras: tuple[str, ...],
-                    seed: int) -> TrajectoryTruth:
+                    seed: int, name: str | None = None) -> TrajectoryTruth:
     """Poses, stamps, VIO and GNSS of one trajectory (no rendering)."""
     rng = np.random.default_rng([seed, pidx, tidx, 1])
     start = calendar.timegm(time.strptime(domain.date, "%Y-%m-%dT%H:%M:%S")) + pidx * 86400 + 3 * 3600 * (pidx % 2)
@@ -71,7 +71,7 @@ def plan_trajectory(preset: Preset, place: Place, pidx: int, tidx: int, domain: 
                preset.rate_hz, int(start) * 10**9 + int(rng.integers(0, 10**9)), rng)
     vio = simulate_vio(dr.T_w_c, rng)
     idx, gnss = gnss_anchors(dr.T_w_c, rng, preset.gnss_fraction)
-    name = f"{place.name}_{domain.name}"
+    name = f"{place.name}_{name or domain.name}"
     return TrajectoryTruth(name, place.name, domain, domain.labels(place.name, extras), dr, vio, idx, gnss)
 
 
@@ -147,12 +147,17 @@ def write_recording(rec: Path, tr: TrajectoryTruth, renderer: Renderer, cam: Pin
 
 def generate(out: Path, preset: Preset, seed: int = 0, overwrite: bool = False, bags: bool = True,
              device: str = "cpu", supersample: int | None = None, compressed: str | None = None,
-             jpeg_quality: int | None = None) -> Path:
+             jpeg_quality: int | None = None, only_places: tuple[str, ...] | None = None) -> Path:
     """Generate every place and trajectory of ``preset`` under ``out`` (atomically: the directory
     appears complete or not at all). Returns ``out``. ``compressed`` ('png' or 'jpeg') writes the
-    bags' camera images as CompressedImage (the recordings and every random draw stay the same)."""
+    bags' camera images as CompressedImage (the recordings and every random draw stay the same).
+    ``only_places``: generate these places only (each exactly as in the whole preset)."""
     out = Path(out)
     check_output_path(out, overwrite, "synth")
+    names = [spec.name for spec in preset.places]
+    unknown = sorted(set(only_places or ()) - set(names))
+    if unknown:
+        raise InputError(f"places {unknown} are not in preset {preset.name!r} ({', '.join(names)})")
     import_recording = None
     if bags:
         try:
@@ -169,11 +174,13 @@ def generate(out: Path, preset: Preset, seed: int = 0, overwrite: bool = False, 
         calib = tmp / "recordings" / "calibration"
         write_calibration(calib, cam, preset.baseline_m)
         for pidx, spec in enumerate(preset.places):
+            if only_places is not None and spec.name not in only_places:
+                continue
             place = build_place(spec.name, spec.layout, preset.length_m * 1.2 + 10, np.random.SeedSequence([seed, pidx, 0]))
             logger.info("place %s (%s): %d primitives", spec.name, spec.layout, len(place.prims))
             for tidx, ts in enumerate(spec.trajectories):
-                dom = DOMAINS[ts.domain]
-                tr = plan_trajectory(preset, place, pidx, tidx, dom, ts.extras, seed)
+                dom = preset.domain(ts.domain)
+                tr = plan_trajectory(preset, place, pidx, tidx, dom, ts.extras, seed, ts.name)
                 rec = tmp / "recordings" / spec.name / tr.name
                 write_recording(rec, tr, Renderer(place, dom, ts.extras, device), cam, preset, seed, pidx, tidx, ss)
                 logger.info("%s: %d frames, %.0f m, %d GNSS anchors", tr.name, len(tr.drive.stamps_ns),

@@ -6,7 +6,7 @@ are linear radiance before the camera's exposure and gamma; the image is 8-bit g
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 
 @dataclass(frozen=True)
@@ -61,11 +61,35 @@ DOMAINS: dict[str, Domain] = {d.name: d for d in (
 )}
 
 
+# Severity: how far a domain sits from the neutral one (overcast spring day). 1 = the domain as defined
+# above; s < 1 moves each radiometric quantity towards the neutral domain's — geometrically for the
+# positive light levels (ambient, sky, exposure: a night at s = 0.5 is as many stops brighter as it is
+# darker than overcast at s = 1), linearly for the rest (sun, snow, headlights, emissive, noise, blur). The
+# kinds stay: shadows, foliage, snow on or off, and the sun's direction do not change with s.
+NEUTRAL = "overcast"
+_GEOMETRIC = ("ambient", "sky_zenith", "sky_horizon", "exposure", "exposure_s")
+_LINEAR = ("sun", "snow", "headlights", "emissive", "read_noise_dn", "shot_noise", "blur_px")
+
+
+def with_severity(domain: Domain, severity: float, neutral: Domain | None = None) -> Domain:
+    """``domain`` at ``severity`` (module comment above); ``severity`` 1 returns it unchanged. A domain that
+    keeps its kind needs a positive severity (snow at s = 0 would have no snow)."""
+    if not 0 < severity <= 1:
+        raise ValueError(f"severity must be in (0, 1], got {severity}")
+    if severity == 1:
+        return domain
+    n = neutral or DOMAINS[NEUTRAL]
+    new = {f: float(getattr(n, f) * (getattr(domain, f) / getattr(n, f)) ** severity) for f in _GEOMETRIC}
+    new |= {f: float(getattr(n, f) + severity * (getattr(domain, f) - getattr(n, f))) for f in _LINEAR}
+    return replace(domain, **new)
+
+
 @dataclass(frozen=True)
 class TrajectorySpec:
     """One trajectory: its domain, and which extra objects (geometric changes) it sees."""
     domain: str
     extras: tuple[str, ...] = ()
+    name: str | None = None  # the trajectory's name suffix (default: the domain's name → "<place>_<domain>")
 
 
 @dataclass(frozen=True)
@@ -103,6 +127,11 @@ class Preset:
     baseline_m: float = 0.3
     gnss_fraction: float = 0.22
     depth_bits: int = 23  # float32 mantissa bits kept in the depth truth (23 = exact float32)
+    severity: float = 1.0  # of every domain, every place (``with_severity``)
+
+    def domain(self, name: str) -> Domain:
+        """The domain ``name`` as this preset renders it (at the preset's severity)."""
+        return with_severity(DOMAINS[name], self.severity)
 
 
 PRESETS: dict[str, Preset] = {p.name: p for p in (
