@@ -58,12 +58,15 @@ class Candidate:
 
 
 CANDIDATES = {c.name: c for c in (
-    Candidate("s200_sev1", 200, 100, 50, 5.0, severity=1.0),        # the previous sample's size, full severity
-    Candidate("s400_sev1", 400, 200, 60, 5.0, severity=1.0),
-    Candidate("s400_sev07", 400, 200, 60, 5.0, severity=0.7),
-    Candidate("s400_sev05", 400, 200, 60, 5.0, severity=0.5),
-    Candidate("s400_sev035", 400, 200, 60, 5.0, severity=0.35),
-    Candidate("s320_sev05", 320, 160, 60, 5.0, severity=0.5),
+    # the previous sample (200×100, full severity) under the keypoint rule: k = 1024 takes nearly every local
+    # maximum at this size (poor ones included) — intra fails; fewer, better keypoints do better
+    Candidate("s200_sev1", 200, 100, 50, 5.0, severity=1.0),
+    Candidate("s200_sev1_k256", 200, 100, 50, 5.0, severity=1.0, max_keypoints=256),
+    Candidate("s400_sev05_k512", 400, 200, 60, 5.0, severity=0.5, max_keypoints=512),
+    Candidate("s320_sev05_k512", 320, 160, 60, 5.0, severity=0.5, max_keypoints=512),
+    Candidate("s400_sev035_k512", 400, 200, 60, 5.0, severity=0.35, max_keypoints=512),
+    Candidate("s400_sev07_k512", 400, 200, 60, 5.0, severity=0.7, max_keypoints=512),
+    Candidate("s400_sev05_k1024", 400, 200, 60, 5.0, severity=0.5, max_keypoints=1024),
     Candidate("tiny", 96, 48, 10, 10.0, 16.0, severity=0.5, max_keypoints=128, min_size=32, base="test_split"),
 )}
 

@@ -104,10 +104,11 @@ def build_sparse_map(map_dir: Path, frames, n_points: int = 400) -> dict:
     return {"points": len(keep)}
 
 
-def test_sparse_map_source(frames, tmp_path):
+def test_sparse_map_source_both_observed(frames, tmp_path):
     pytest.importorskip("pycolmap")
     info = build_sparse_map(tmp_path / "map", frames)
-    src = SparseMapSource(tmp_path / "map")
+    src = make_source(f"sparse-both:{tmp_path / 'map'}")
+    assert isinstance(src, SparseMapSource) and src.mode == "both" and src.name == "sparse-both"
     r = src.correspond(frames[0], frames[2])
     assert 20 < len(r.matches) <= info["points"]
     assert np.abs(r.loop_err_px).max() < 1e-3  # projections = observed keypoints (exact synthetic map)
@@ -122,7 +123,7 @@ def test_sparse_map_source(frames, tmp_path):
 def test_homography_source_and_make_source(frames):
     r = HomographySource().correspond(frames[0], frames[0])
     assert r.matches.shape == (200 * 100, 4) and (r.matches[:, :2] == r.matches[:, 2:]).all()
-    for bad in ("nerf", "depth:", "sparse", "truth:x", "warpc"):
+    for bad in ("nerf", "depth:", "sparse", "sparse-both", "truth:x", "warpc"):
         with pytest.raises(InputError, match="--source"):
             make_source(bad)
     with pytest.raises(InputError, match="does not exist"):
@@ -141,7 +142,8 @@ def test_twin_builds_a_dataset_for_every_source(frames, tmp_path, monkeypatch):
         render_depth=lambda T, cam: by_pose.get(np.asarray(T, np.float64).tobytes()))
     monkeypatch.setitem(sys.modules, "icdc_ros.nerf.render", fake)
     counts = {}
-    for spec in ("truth", f"depth:{depth_dir}", f"sparse:{tmp_path / 'map'}", "homography", "nerf:/x"):
+    for spec in ("truth", f"depth:{depth_dir}", f"sparse:{tmp_path / 'map'}", f"sparse-both:{tmp_path / 'map'}",
+                 "homography", "nerf:/x"):
         out = tmp_path / spec.split(":")[0] / "data"
         assert icdc(["correspondences", "--bags", str(BAG), "--source", spec, "--out", str(out),
                      "--ref-spacing-m", "12"]) == 0
@@ -153,7 +155,8 @@ def test_twin_builds_a_dataset_for_every_source(frames, tmp_path, monkeypatch):
             s = ds.load(0)
             assert s.source == spec.split(":")[0] and s.image_i.shape == (100, 200)
     assert counts["truth"]["pairs"] > 10 and counts["depth"]["pairs"] == counts["truth"]["pairs"]
-    assert counts["sparse"]["pairs"] > 0 and counts["homography"]["pairs"] == counts["truth"]["stream"]["references"]
+    assert counts["sparse"]["pairs"] >= counts["sparse-both"]["pairs"] > 0
+    assert counts["homography"]["pairs"] == counts["truth"]["stream"]["references"]
     assert counts["nerf"]["pairs"] == counts["depth"]["pairs"]
     assert icdc(["correspondences", "--bags", str(BAG), "--source", "truth", "--out",
                  str(tmp_path / "truth" / "data")]) == 2  # exists: refused without --overwrite

@@ -310,8 +310,9 @@ def test_experiment_killed_resumes_to_a_complete_report(synth_split_dir, tmp_pat
     rep = json.loads((run / "report.json").read_text())
     assert rep["complete"] and rep["test_place"] == "P2" and rep["bench_poses"] == "truth"
     bench = run / "bench" / "silk_homography" / "seed0"
-    summary = {"relative": summarize_relative(json.loads((bench / "relative" / "results.json").read_text())),
-               "absolute": summarize_absolute(json.loads((bench / "absolute" / "results.json").read_text()))}
+    summary = {"relative": summarize_relative(json.loads((bench / "relative" / "results.json").read_text()))} | {
+        kind: summarize_absolute(json.loads((bench / kind / "results.json").read_text()))
+        for kind in ("absolute", "absolute_global")}
     assert json.loads(json.dumps(summary, default=float)) == rep["methods"]["silk_homography"]["seeds"][0]
     assert json.loads((run / "train" / "silk_homography" / "seed0" / "done.json").read_text())["step"] == 1
     data_report = json.loads((data / "report.json").read_text())
@@ -334,7 +335,7 @@ def test_experiment_depth_of_a_trajectory_appears_whole(tmp_path, monkeypatch):
     (out.parent / f".P1_sunny.tmp-{dead}-abc" / "cam0").mkdir(parents=True)  # a killed render's
     seen = []
 
-    def frame_by_frame(nerf_dir, bag, root, frames, scale, overwrite):  # as render_bag writes
+    def frame_by_frame(nerf_dir, bag, root, frames, scale, overwrite, poses=None):  # as render_bag writes
         cam = root / "P1_sunny" / "cam0"
         cam.mkdir(parents=True)
         for k in range(3):

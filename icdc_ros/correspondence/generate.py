@@ -1,7 +1,8 @@
 """The correspondence generator (library object of the ``correspondence_generator`` node) and its
 offline twin ``icdc correspondences``.
 
-    icdc correspondences --bags BAG... --source nerf:DIR|depth:DIR|sparse:MAP_DIR|truth|homography --out DATA_DIR
+    icdc correspondences --bags BAG... --source nerf:DIR|depth:DIR|sparse:MAP_DIR|sparse-both:MAP_DIR|truth|homography \
+        --out DATA_DIR [--poses MAP_DIR/joint]
 
 :class:`CorrespondenceGenerator` takes frames in stamp order (per trajectory), selects training pairs
 with the streaming rule (:mod:`icdc_ros.geometry.training_stream`, one stream per place: trajectories
@@ -26,7 +27,7 @@ import numpy as np
 from icdc_ros.correspondence.dataset import write_frame, write_pair
 from icdc_ros.correspondence.dense import ALPHA_PX, BETA_M, dense_correspondences
 from icdc_ros.correspondence.sources import (SOURCES, DenseDepthSource, Frame, HomographySource, PairResult, PairSource,
-                                             make_source)
+                                             make_source, read_map_poses)
 from icdc_ros.data import bagio
 from icdc_ros.data.sync import TimeSynchronizer
 from icdc_ros.geometry.training_stream import StreamFrame, TrainingRule, TrainingStream
@@ -161,6 +162,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(0, the default: keep all; 1.2 suits full-resolution NeRF depth)")
     parser.add_argument("--pose-topic", default=None,
                         help="pose topic suffix (default: ground_truth/pose for --source truth, else camera/pose)")
+    parser.add_argument("--poses", type=Path, default=None, metavar="MAP_DIR/joint",
+                        help="the refined map's poses (poses.txt or its directory): matches are reprojected with "
+                             "them instead of the pose topic's; frames without a map pose are skipped and counted")
     parser.add_argument("--ref-spacing-m", type=float, default=TrainingRule.ref_spacing_m)
     parser.add_argument("--max-distance-m", type=float, default=TrainingRule.max_distance_m)
     parser.add_argument("--overwrite", action="store_true", help="replace an existing DATA_DIR")
@@ -168,28 +172,44 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def generate_dataset(bags: list[Path], source_spec: str, out: Path, alpha_px: float = ALPHA_PX, beta_m: float = BETA_M,
                      pose_topic: str | None = None, rule: TrainingRule | None = None, overwrite: bool = False,
-                     edge_ratio: float | None = None) -> dict:
+                     edge_ratio: float | None = None, poses: Path | None = None) -> dict:
     """The library twin of ``icdc correspondences``: frames of ``bags`` (in order) through the streaming pair
-    rule and ``source_spec`` into the dataset ``out`` (written atomically); returns its report."""
+    rule and ``source_spec`` into the dataset ``out`` (written atomically); returns its report.
+
+    ``poses`` (a map's poses.txt or its directory, :func:`~icdc_ros.correspondence.sources.read_map_poses`):
+    every frame takes its pose from there instead of ``pose_topic`` (pair selection and reprojection alike);
+    frames without a map pose are skipped, counted in the report's ``frames_without_map_pose``."""
     from tqdm import tqdm
 
     out = Path(out)
     check_output_path(out, overwrite, "correspondences")
+    map_poses = read_map_poses(poses) if poses is not None else None
     source = make_source(source_spec, alpha_px, beta_m, edge_ratio)
     truth = source_spec == "truth"
     pose_topic = pose_topic or ("ground_truth/pose" if truth else "camera/pose")
     with atomic_path(out, "correspondences") as tmp:
         tmp.mkdir(parents=True)
         gen = CorrespondenceGenerator(tmp, source, rule or TrainingRule())
+        without_pose = 0
         with tqdm(desc=f"correspondences ({source.name})", unit="frame") as bar:
             for bag in bags:
                 for frame in bag_frames(bag, pose_topic, "ground_truth/depth" if truth else None):
+                    if map_poses is not None:
+                        if frame.name not in map_poses:
+                            without_pose += 1
+                            continue
+                        frame.T_w_c = map_poses[frame.name]
                     gen.add(frame)
                     bar.update()
                     bar.set_postfix(pairs=gen.pairs, refresh=False)
             gen.flush()
         report = gen.report()
         report["bags"] = [str(b) for b in bags]
+        report["poses"] = str(poses) if poses is not None else pose_topic
+        if map_poses is not None:
+            report["frames_without_map_pose"] = without_pose
+            if without_pose:
+                logger.warning("%d frames have no pose in %s: skipped", without_pose, poses)
         atomic_write_text(tmp / "report.json", json.dumps(report, indent=1))
     logger.info("%s: %d pairs (%d intra, %d cross), drops %s", out, report["pairs"], report["intra"],
                 report["cross"], report["drops"] or "none")
@@ -204,6 +224,6 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("; ".join(errors) or f"no bags in {args.bags}")
     rule = TrainingRule(ref_spacing_m=args.ref_spacing_m, max_distance_m=args.max_distance_m)
     report = generate_dataset(bags, args.source, args.out, args.alpha_px, args.beta_m, args.pose_topic, rule,
-                              args.overwrite, args.edge_ratio or None)
+                              args.overwrite, args.edge_ratio or None, args.poses)
     print(json.dumps({k: report[k] for k in ("source", "pairs", "intra", "cross", "drops")}))
     return 0

@@ -9,15 +9,18 @@ A source turns a pair of frames into matches (:meth:`PairSource.correspond` → 
   ``truth`` (the bag's ``ground_truth/depth``: the synthetic oracle; also the node's ``camera/depth``),
   ``depth:DIR`` (DESIGN §5 files ``DIR/<traj>/<cam>/<stamp_ns>.npy`` + ``intrinsics.json``, rendered
   elsewhere), ``nerf:NERF_DIR`` (``icdc_ros.nerf.render.load_renderer(nerf_dir, traj).render_depth``);
-* :class:`SparseMapSource` (``sparse:MAP_DIR``): the paper's sparse-SfM baseline — the 3-D points of
-  ``MAP_DIR/joint/`` (COLMAP model, images named by frame identity) observed in both images,
-  projected into both with the frames' poses;
+* :class:`SparseMapSource` (``sparse:MAP_DIR``): the paper's sparse-SfM baseline — the keypoints of I
+  that ``MAP_DIR/joint/`` (COLMAP model, images named by frame identity) triangulated, with their map
+  depth reprojected into J with the frames' poses (kept in J's view, in front of J);
+  ``sparse-both:MAP_DIR``: the variant the paper rejected as too sparse, only the points observed in both
+  images, projected into both;
 * :class:`HomographySource` (``homography``): R2D2's default — a frame paired with itself with
   identity matches; the trainer warps one copy by a random homography and augments both
   (``icdc_ros.features.augment``).
 
-Matches are in the pixels of the frames' images (DESIGN §3); a depth rendered at another scale is
-mapped with ``x_img = (x + 0.5)·s − 0.5``.
+Matches are in the pixels of the frames' images (DESIGN §3), and α counts those full-resolution pixels: a
+depth rendered at another scale is upsampled to the image's resolution before the loop and depth tests
+(:func:`upsample_depth`; ``docs/correspondences.md`` says why this rule and not α scaled by the render scale).
 
 Optionally (``edge_ratio``, off by default; beyond the paper's two tests) rendered depth first loses its
 depth edges (:func:`drop_depth_edges`): at an occlusion boundary a NeRF's depth mixes foreground and
@@ -41,7 +44,7 @@ from icdc_ros.geometry.camera import PinholeCamera
 from icdc_ros.geometry.poses import invert
 from icdc_ros.utils import InputError, logger
 
-SOURCES = ("nerf:DIR", "depth:DIR", "sparse:MAP_DIR", "truth", "homography")
+SOURCES = ("nerf:DIR", "depth:DIR", "sparse:MAP_DIR", "sparse-both:MAP_DIR", "truth", "homography")
 EDGE_RATIO = 1.2   # the tuned edge_ratio: drop a pixel when its 3×3 neighbourhood's max / min depth exceeds it
 
 
@@ -98,6 +101,21 @@ class PairSource(Protocol):
     name: str
 
     def correspond(self, fi: Frame, fj: Frame) -> PairResult: ...
+
+
+def read_map_poses(path: Path) -> dict[str, np.ndarray]:
+    """{frame identity: T_w_c} of a map: ``path`` is a poses.txt, a directory holding one (``MAP_DIR/joint``)
+    or a map directory holding ``joint/poses.txt``. What ``--poses`` of ``icdc render-depth`` and ``icdc
+    correspondences`` reads, so that depth is rendered at, and matches reprojected with, the refined poses."""
+    from icdc_ros.data.poses_io import read_poses_txt
+
+    p = Path(path)
+    if p.is_dir():
+        p = next((c for c in (p / "poses.txt", p / "joint" / "poses.txt") if c.is_file()), p / "poses.txt")
+    poses = read_poses_txt(p)
+    if not poses:
+        raise InputError(f"--poses {path}: {p} holds no pose")
+    return poses
 
 
 # --- depth sources ---------------------------------------------------------------------------------
@@ -167,15 +185,35 @@ class NerfDepth:
         return (None if depth is None else np.asarray(depth, np.float32)), frame.camera
 
 
-def _to_image_pixels(xy: np.ndarray, depth_cam: PinholeCamera, cam: PinholeCamera) -> np.ndarray:
+def upsample_depth(depth: np.ndarray, depth_cam: PinholeCamera, cam: PinholeCamera) -> np.ndarray:
+    """``depth`` (at ``depth_cam``, a scaled copy of ``cam``) sampled at every pixel of ``cam``: bilinear,
+    NaN-aware (a pixel next to a hole stays NaN, so no depth is blended across invalid pixels), border
+    pixels clamped to the nearest render pixel. Same size: unchanged."""
     if (depth_cam.width, depth_cam.height) == (cam.width, cam.height):
-        return xy
-    s = np.array([cam.width / depth_cam.width, cam.height / depth_cam.height], np.float32)
-    return (xy + 0.5) * s - 0.5
+        return depth
+    import torch
+
+    from icdc_ros.correspondence.dense import sample_bilinear_nan
+
+    Hs, Ws = depth.shape
+    if (Ws, Hs) != (depth_cam.width, depth_cam.height):
+        raise InputError(f"depth {Hs}×{Ws} does not match its camera ({depth_cam.height}×{depth_cam.width})")
+    # the same ray in both cameras: x_s = (x − cx)·fx_s / fx + cx_s (for cam.scaled(s): (x + 0.5)·s − 0.5)
+    x = ((np.arange(cam.width) - cam.cx) * depth_cam.fx / cam.fx + depth_cam.cx).clip(0, Ws - 1)
+    y = ((np.arange(cam.height) - cam.cy) * depth_cam.fy / cam.fy + depth_cam.cy).clip(0, Hs - 1)
+    gy, gx = np.meshgrid(y, x, indexing="ij")
+    d = torch.from_numpy(np.where(np.asarray(depth) > 0, depth, np.nan).astype(np.float64))
+    out = sample_bilinear_nan(d, torch.from_numpy(gx), torch.from_numpy(gy))
+    return out.numpy().astype(np.float32)
 
 
 class DenseDepthSource:
-    """Dense iCDC correspondences from a depth source (loop test α px, depth test β m); depth cached per frame."""
+    """Dense iCDC correspondences from a depth source (loop test α px, depth test β m); depth cached per frame.
+
+    The α rule: a depth at another scale than the image (a render at ``render_scale``) is first upsampled to
+    the image's resolution (:func:`upsample_depth`), so both tests run on the image's pixel grid, α counts
+    full-resolution image pixels whatever the render scale, every image pixel can get a match, and
+    ``stats["pixels"]`` (the density's denominator) is the image's pixel count."""
 
     def __init__(self, kind: str, depth: DepthFn | None = None, alpha_px: float = ALPHA_PX, beta_m: float = BETA_M,
                  cache: int = 64, edge_ratio: float | None = None):
@@ -201,26 +239,41 @@ class DenseDepthSource:
             return PairResult(np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros(0, np.float32),
                               {"pixels": 1}, f"no depth for {missing}")
         (Di, ci), (Dj, cj) = di, dj
-        r = dense_correspondences(Di, Dj, ci.K, cj.K, fi.T_w_c, fj.T_w_c, self.alpha_px, self.beta_m)
-        m = r.matches.copy()
-        m[:, :2] = _to_image_pixels(m[:, :2], ci, fi.camera)
-        m[:, 2:] = _to_image_pixels(m[:, 2:], cj, fj.camera)
-        return PairResult(m, r.loop_err_px, r.depth_err_m, r.stats, r.reason)
+        Di, Dj = upsample_depth(np.asarray(Di), ci, fi.camera), upsample_depth(np.asarray(Dj), cj, fj.camera)
+        r = dense_correspondences(Di, Dj, fi.camera.K, fj.camera.K, fi.T_w_c, fj.T_w_c, self.alpha_px, self.beta_m)
+        return PairResult(r.matches, r.loop_err_px, r.depth_err_m, r.stats, r.reason)
 
 
 # --- sparse map baseline -------------------------------------------------------------------------------
 
+SPARSE_MODES = ("reproject", "both")
+
+
 class SparseMapSource:
-    """``sparse:MAP_DIR`` — points of ``MAP_DIR/joint`` seen in both images, projected into both.
+    """The sparse-SfM baseline from the COLMAP model of ``MAP_DIR/joint`` (images named by frame identity).
 
-    ``loop_err_px`` holds the distance in J between the projection and the observed keypoint (COLMAP's
-    +0.5 pixel centres converted); ``depth_err_m`` is NaN (no depth test for sparse points)."""
+    ``mode="reproject"`` (``sparse:MAP_DIR``, the paper's): every keypoint of I that the map triangulated,
+    lifted with its map depth (the z of its 3-D point in I's camera, at I's pose) and projected into J with
+    J's pose, kept where it lands in J's image in front of J. No occlusion test: the paper accepts the
+    occlusion that reprojection across arbitrary views brings for more varied supervision. ``loop_err_px``
+    holds the keypoint's reprojection residual in I (map point projected at I's pose vs the observation),
+    a measure of the map's consistency at that keypoint.
 
-    name = "sparse"
+    ``mode="both"`` (``sparse-both:MAP_DIR``, the direct use of the map's matches that the paper found too
+    sparse): only points observed in both images, each projected into both; ``loop_err_px`` is the distance
+    in J between the projection and the observed keypoint.
 
-    def __init__(self, map_dir: Path):
+    Either way ``depth_err_m`` is NaN (no depth test for sparse points), keypoints are converted from
+    COLMAP's +0.5 pixel centres, and the poses are the frames' (``T_w_c``, e.g. the map's own with
+    ``--poses``)."""
+
+    def __init__(self, map_dir: Path, mode: str = "reproject"):
         import pycolmap
 
+        if mode not in SPARSE_MODES:
+            raise InputError(f"sparse source: mode must be one of {SPARSE_MODES}, got {mode!r}")
+        self.mode = mode
+        self.name = "sparse" if mode == "reproject" else "sparse-both"
         path = Path(map_dir) / "joint"
         if (path / "model").is_dir():  # icdc refine-map writes the COLMAP model to MAP_DIR/joint/model/
             path = path / "model"
@@ -230,23 +283,50 @@ class SparseMapSource:
             rec = pycolmap.Reconstruction(str(path))
         except Exception as exc:  # pycolmap raises RuntimeError / ValueError on broken models
             raise InputError(f"sparse source: cannot read the COLMAP model {path}: {exc}") from exc
-        self.xyz = {pid: np.asarray(p.xyz, np.float64) for pid, p in rec.points3D.items()}
-        self.obs: dict[str, dict[int, np.ndarray]] = {}
+        xyz = {pid: np.asarray(p.xyz, np.float64) for pid, p in rec.points3D.items()}
+        # per image: (point ids, N×2 keypoints in DESIGN §3 pixels, N×3 world points)
+        self.obs: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         for img in rec.images.values():
-            self.obs[img.name] = {p.point3D_id: np.asarray(p.xy, np.float64) - 0.5
-                                  for p in img.points2D if p.has_point3D()}
-        logger.info("sparse map %s: %d images, %d points", path, len(self.obs), len(self.xyz))
+            pts = [(p.point3D_id, p.xy) for p in img.points2D if p.has_point3D()]
+            ids = np.array([k for k, _ in pts], np.int64)
+            xy = np.array([v for _, v in pts], np.float64).reshape(-1, 2) - 0.5
+            X = np.stack([xyz[k] for k in ids]) if len(ids) else np.zeros((0, 3))
+            self.obs[img.name] = (ids, xy, X)
+        logger.info("sparse map %s (%s): %d images, %d points", path, mode, len(self.obs), len(xyz))
 
     def correspond(self, fi: Frame, fj: Frame) -> PairResult:
         oi, oj = self.obs.get(fi.name), self.obs.get(fj.name)
-        empty = lambda why: PairResult(np.zeros((0, 4), np.float32), np.zeros(0, np.float32),  # noqa: E731
-                                       np.zeros(0, np.float32), {"pixels": fi.camera.width * fi.camera.height}, why)
+        pixels = fi.camera.width * fi.camera.height
         if oi is None or oj is None:
-            return empty(f"frame {fi.name if oi is None else fj.name} is not in the sparse map")
-        ids = sorted(set(oi) & set(oj))
-        if not ids:
-            return empty("no map point seen in both frames")
-        X = np.stack([self.xyz[k] for k in ids])
+            return _empty(pixels, f"frame {fi.name if oi is None else fj.name} is not in the sparse map")
+        return self._reproject(fi, fj, oi) if self.mode == "reproject" else self._both(fi, fj, oi, oj)
+
+    @staticmethod
+    def _reproject(fi: Frame, fj: Frame, oi) -> PairResult:
+        ids, kp_i, X = oi
+        pixels = fi.camera.width * fi.camera.height
+        if not len(ids):
+            return _empty(pixels, f"frame {fi.name} has no triangulated keypoint")
+        Ti = invert(fi.T_w_c)
+        uv_i, z_i = fi.camera.project(X @ Ti[:3, :3].T + Ti[:3, 3])   # map depth of each keypoint in I
+        front = z_i > 0
+        Xw = fi.camera.unproject(kp_i[front], z_i[front]) @ fi.T_w_c[:3, :3].T + fi.T_w_c[:3, 3]
+        Tj = invert(fj.T_w_c)
+        uv_j, z_j = fj.camera.project(Xw @ Tj[:3, :3].T + Tj[:3, 3])
+        ok = (z_j > 0) & fj.camera.in_image(np.nan_to_num(uv_j, nan=-1e9))
+        m = np.concatenate([kp_i[front], uv_j], 1)[ok].astype(np.float32)
+        err = np.linalg.norm(uv_i[front][ok] - kp_i[front][ok], axis=1).astype(np.float32)
+        stats = {"pixels": pixels, "map_keypoints": len(ids), "in_front_of_i": int(front.sum()), "kept": len(m)}
+        return PairResult(m, err, np.full(len(m), np.nan, np.float32), stats,
+                          "" if len(m) else "no map keypoint of I reprojects into J")
+
+    @staticmethod
+    def _both(fi: Frame, fj: Frame, oi, oj) -> PairResult:
+        pixels = fi.camera.width * fi.camera.height
+        ids, ia, ja = np.intersect1d(oi[0], oj[0], return_indices=True)
+        if not len(ids):
+            return _empty(pixels, "no map point seen in both frames")
+        X = oi[2][ia]
         uv = []
         ok = np.ones(len(ids), bool)
         for f in (fi, fj):
@@ -255,10 +335,15 @@ class SparseMapSource:
             ok &= (z > 0) & f.camera.in_image(np.nan_to_num(p, nan=-1e9))
             uv.append(p)
         m = np.concatenate(uv, 1)[ok].astype(np.float32)
-        kp_j = np.stack([oj[k] for k in ids])[ok]
-        err = np.linalg.norm(m[:, 2:] - kp_j, axis=1).astype(np.float32)
-        stats = {"pixels": fi.camera.width * fi.camera.height, "shared_points": len(ids), "kept": len(m)}
-        return PairResult(m, err, np.full(len(m), np.nan, np.float32), stats, "" if len(m) else "shared points out of view")
+        err = np.linalg.norm(m[:, 2:] - oj[1][ja][ok], axis=1).astype(np.float32)
+        stats = {"pixels": pixels, "shared_points": len(ids), "kept": len(m)}
+        return PairResult(m, err, np.full(len(m), np.nan, np.float32), stats,
+                          "" if len(m) else "shared points out of view")
+
+
+def _empty(pixels: int, why: str) -> PairResult:
+    return PairResult(np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros(0, np.float32),
+                      {"pixels": pixels}, why)
 
 
 # --- homography baseline ------------------------------------------------------------------------------
@@ -282,16 +367,17 @@ class HomographySource:
 
 def make_source(spec: str, alpha_px: float = ALPHA_PX, beta_m: float = BETA_M,
                 edge_ratio: float | None = None) -> PairSource:
-    """``nerf:DIR`` | ``depth:DIR`` | ``sparse:MAP_DIR`` | ``truth`` | ``homography`` → a source; ``edge_ratio``
-    applies to the rendered depth of ``nerf`` and ``depth`` (None: no edge filter, the default)."""
+    """``nerf:DIR`` | ``depth:DIR`` | ``sparse:MAP_DIR`` | ``sparse-both:MAP_DIR`` | ``truth`` | ``homography``
+    → a source; ``edge_ratio`` applies to the rendered depth of ``nerf`` and ``depth`` (None: no edge filter,
+    the default)."""
     kind, _, arg = spec.partition(":")
     if kind == "truth" and not arg:
         return DenseDepthSource("truth", truth_depth, alpha_px, beta_m)
     if kind == "homography" and not arg:
         return HomographySource()
-    if kind in ("depth", "nerf", "sparse") and arg:
-        if kind == "sparse":
-            return SparseMapSource(Path(arg))
+    if kind in ("depth", "nerf", "sparse", "sparse-both") and arg:
+        if kind.startswith("sparse"):
+            return SparseMapSource(Path(arg), "reproject" if kind == "sparse" else "both")
         fn = FileDepth(Path(arg)) if kind == "depth" else NerfDepth(Path(arg))
         return DenseDepthSource(kind, fn, alpha_px, beta_m, edge_ratio=edge_ratio)
     raise InputError(f"--source {spec!r}: expected one of {' | '.join(SOURCES)}")

@@ -5,9 +5,10 @@ forward-motion demonstration.
 Ground truth for a pair: the true target of each pixel of I, from true depth and true poses
 (``dense_correspondences`` with true depth and the tests switched off, i.e. plain reprojection, kept
 only where the true geometry is mutually visible: true loop error ≤ 0.5 px and true depth error ≤ 5 cm).
-For a source's matches: precision = share within 1 px / 2 px of the true target (a match whose
-source pixel has no true target counts as wrong); density = kept / all pixels and relative to the
-oracle's (true depth, default α, β).
+For a source's matches: precision = share within 2 px (and 1 px) of the true target, in full-resolution
+image pixels (a match whose source pixel has no true target counts as wrong); density = kept matches ÷
+the full-resolution pixels of I, and relative to the oracle's: true depth at full resolution, default α, β
+(α in full-resolution pixels, as every dense source applies it: ``docs/correspondences.md``).
 """
 from __future__ import annotations
 
@@ -59,7 +60,8 @@ def true_targets(depth_i, depth_j, K_i, K_j, T_w_i, T_w_j) -> np.ndarray:
 
 
 def score_matches(matches: np.ndarray, truth_aflow: np.ndarray) -> dict:
-    """Precision at 1 px / 2 px and counts of N×4 matches against a true aflow (H×W×2)."""
+    """Precision at 1 px / 2 px and counts of N×4 matches against a true aflow (H×W×2, the image's full
+    resolution); ``precision`` is the 2 px share; density = kept ÷ H·W."""
     H, W = truth_aflow.shape[:2]
     m = np.asarray(matches, np.float64).reshape(-1, 4)
     xi, yi = np.rint(m[:, 0]).astype(int), np.rint(m[:, 1]).astype(int)
@@ -68,34 +70,47 @@ def score_matches(matches: np.ndarray, truth_aflow: np.ndarray) -> dict:
     err[ok] = np.linalg.norm(truth_aflow[yi[ok], xi[ok]] - m[ok, 2:], axis=1)
     err[~np.isfinite(err)] = np.inf
     n = max(len(m), 1)
-    return dict(kept=len(m), within_1px=float((err <= 1).sum() / n), within_2px=float((err <= 2).sum() / n),
+    w2 = float((err <= 2).sum() / n)
+    return dict(kept=len(m), within_1px=float((err <= 1).sum() / n), within_2px=w2, precision=w2,
                 density=len(m) / (H * W))
 
 
+def full_resolution_truth(frame) -> np.ndarray:
+    """A frame's true depth at its image's resolution (upsampled when it is stored at another scale)."""
+    from icdc_ros.correspondence.sources import upsample_depth
+
+    d = np.asarray(frame.depth)
+    cam = getattr(frame, "depth_camera", None) or frame.camera
+    if d.shape != (frame.camera.height, frame.camera.width):
+        d = upsample_depth(d, cam, frame.camera)
+    return d
+
+
 def quality_table(pairs, sources: dict, alphas_betas=((2.0, 0.15),)) -> list[dict]:
-    """Rows (source, α, β, precision, density, density vs oracle) over ``pairs`` of (frame_i, frame_j)
-    Frames with true depth (``.depth``) and true poses; ``sources``: name → DenseDepthSource-like factory(α, β)."""
+    """Rows (source, α, β, precision = within 2 px, within 1 px, density, oracle density, density vs oracle)
+    over ``pairs`` of (frame_i, frame_j) Frames with true depth (``.depth``) and true poses; ``sources``:
+    name → factory(α, β) of a source (``DenseDepthSource``-like; a sparse source may ignore α, β). Pixels are
+    the images' full-resolution pixels throughout; the oracle is true depth at full resolution."""
+    truths, oracle = {}, {}
+    for fi, fj in pairs:
+        Di, Dj = full_resolution_truth(fi), full_resolution_truth(fj)
+        key = (fi.name, fj.name)
+        truths[key] = true_targets(Di, Dj, fi.camera.K, fj.camera.K, fi.T_w_c, fj.T_w_c)
+        oracle[key] = dense_correspondences(Di, Dj, fi.camera.K, fj.camera.K, fi.T_w_c, fj.T_w_c).stats["kept"]
+    pixels = sum(fi.camera.width * fi.camera.height for fi, _ in pairs)
+    n_oracle = sum(oracle.values())
     rows = []
-    truths = {}
-    for fi, fj in pairs:
-        truths[(fi.name, fj.name)] = true_targets(fi.depth, fj.depth, fi.camera.K, fj.camera.K, fi.T_w_c, fj.T_w_c)
-    oracle = {}
-    for fi, fj in pairs:
-        oracle[(fi.name, fj.name)] = dense_correspondences(fi.depth, fj.depth, fi.camera.K, fj.camera.K, fi.T_w_c,
-                                                           fj.T_w_c).stats["kept"]
     for name, make in sources.items():
         for a, b in alphas_betas:
             src = make(a, b)
-            tot = dict(kept=0, w1=0.0, w2=0.0, pixels=0, oracle=0)
+            kept, w1, w2 = 0, 0.0, 0.0
             for fi, fj in pairs:
-                r = src.correspond(fi, fj)
-                s = score_matches(r.matches, truths[(fi.name, fj.name)])
-                tot["kept"] += s["kept"]
-                tot["w1"] += s["within_1px"] * s["kept"]
-                tot["w2"] += s["within_2px"] * s["kept"]
-                tot["pixels"] += fi.camera.width * fi.camera.height
-                tot["oracle"] += oracle[(fi.name, fj.name)]
-            k = max(tot["kept"], 1)
-            rows.append(dict(source=name, alpha_px=a, beta_m=b, within_1px=tot["w1"] / k, within_2px=tot["w2"] / k,
-                             density=tot["kept"] / tot["pixels"], rel_density=tot["kept"] / max(tot["oracle"], 1)))
+                s = score_matches(src.correspond(fi, fj).matches, truths[(fi.name, fj.name)])
+                kept += s["kept"]
+                w1 += s["within_1px"] * s["kept"]
+                w2 += s["within_2px"] * s["kept"]
+            k = max(kept, 1)
+            rows.append(dict(source=name, alpha_px=a, beta_m=b, pairs=len(pairs), kept=kept, within_1px=w1 / k,
+                             within_2px=w2 / k, precision=w2 / k, density=kept / max(pixels, 1),
+                             oracle_density=n_oracle / max(pixels, 1), rel_density=kept / max(n_oracle, 1)))
     return rows

@@ -28,6 +28,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--silk-steps", type=int, default=d.silk_steps)
     p.add_argument("--batch", type=int, default=None)
     p.add_argument("--crop", type=int, default=None)
+    p.add_argument("--lr", type=float, default=d.lr, help="fine-tuning learning rate")
+    p.add_argument("--sampler", default=d.sampler, choices=("r2d2", "ours"),
+                   help="R2D2 training pipeline: naver/r2d2's sampler + augmentation, or our own (docs/training.md)")
+    p.add_argument("--poses", default=d.poses, choices=("map", "bag"),
+                   help="render depth and reproject correspondences at the refined map's poses or the bags' poses")
     p.add_argument("--max-keypoints", type=int, default=d.max_keypoints, help="keypoints per image, every network")
     p.add_argument("--keypoint-rule", default=d.keypoint_rule, choices=KEYPOINT_RULES,
                    help="top-k: every network its k best local maxima, detection thresholds at 0 (the same count "
@@ -69,6 +74,7 @@ def run(args: argparse.Namespace) -> int:
                            nerf_config=nerf_config,
                            render_scale=args.render_scale, r2d2_steps=args.r2d2_steps, silk_steps=args.silk_steps,
                            batch=args.batch, crop=args.crop, max_keypoints=args.max_keypoints, keypoint_rule=args.keypoint_rule,
+                           lr=args.lr, sampler=args.sampler, poses=args.poses,
                            r2d2_options=r2d2_options, bench_poses=args.bench_poses, threads=args.threads)
     root = Path(args.bags[0]) if len(args.bags) == 1 and Path(args.bags[0]).is_dir() else None
     out.mkdir(parents=True, exist_ok=True)

@@ -16,7 +16,8 @@ class Method:
 METHODS: dict[str, Method] = {
     "r2d2_default": Method("r2d2", None, "official r2d2_WASF_N16 weights"),
     "r2d2_homography": Method("r2d2", "homography", "fine-tuned on random homographies of the training images"),
-    "r2d2_sparse": Method("r2d2", "sparse", "fine-tuned on sparse-map correspondences (refined SfM points)"),
+    "r2d2_sparse": Method("r2d2", "sparse", "fine-tuned on sparse-map correspondences (the refined map's keypoints of I with their map depth, "
+                           "reprojected into J: the paper's variant)"),
     "r2d2_icdc": Method("r2d2", "icdc", "fine-tuned on iCDC correspondences (NeRF depth)"),
     "r2d2_oracle": Method("r2d2", "oracle", "fine-tuned on true-depth correspondences (upper reference)"),
     "silk_homography": Method("silk", "homography", "SiLK from scratch on random homographies"),
@@ -35,12 +36,14 @@ class ExperimentConfig:
     nerf_minutes: float = 2.0              # per block, when the NeRFs are trained here
     nerf_config: dict = field(default_factory=dict)  # NerfConfig overrides for blocks trained here
     render_scale: float = 0.25             # NeRF depth scale for correspondences (CPU)
-    r2d2_steps: int = 30                   # fine-tuning steps per run (CPU budget: README "The experiment")
-    silk_steps: int = 30
+    r2d2_steps: int = 150                  # fine-tuning steps per run (5× the 30 steps of 2 × 128² before)
+    silk_steps: int = 150
     batch: int | None = None               # None: the trainer's device default
     crop: int | None = None
     lr: float = 1e-4
-    max_keypoints: int = 1024              # per image, every network (keypoint_rule)
+    sampler: str = "r2d2"                  # R2D2 training pipeline: naver/r2d2's (r2d2) or our own (ours)
+    poses: str = "map"                     # render and reproject at the refined map's poses (map) or the bags' (bag)
+    max_keypoints: int = 256               # per image, every network (keypoint_rule); calibrated with the sample
     keypoint_rule: str = "top-k"           # features.registry.KEYPOINT_RULES
     r2d2_options: dict = field(default_factory=lambda: {"min_size": 64})  # pyramid on 200-px images
     bench_poses: str = "auto"              # truth | map | auto (truth when the bags have it)

@@ -179,8 +179,16 @@ class Experiment:
                 # atomic_path's marker: the trajectory was renamed into place whole (render_bag writes
                 # frame by frame, cam0/intrinsics.json after the first: no sign of a finished render)
                 if not (out / traj / OUTPUT_MARKER).is_file():
-                    self._timed("render_s", _render_whole, nd, b, out / traj, self.cfg.render_scale)
+                    self._timed("render_s", _render_whole, nd, b, out / traj, self.cfg.render_scale,
+                                self.frame_poses(place))
         return out
+
+    def frame_poses(self, place: str) -> Path | None:
+        """The poses depth is rendered at and correspondences reprojected with: the refined map's (the paper's
+        and the main job's) unless ``cfg.poses`` is ``bag`` (the bags' GNSS + VIO poses)."""
+        if self.cfg.poses not in ("map", "bag"):
+            raise InputError(f"poses must be map or bag, not {self.cfg.poses!r}")
+        return self.map_dir(place) / "joint" / "poses.txt" if self.cfg.poses == "map" else None
 
     def dataset(self, source: str, place: str) -> Path:
         from icdc_ros.correspondence.generate import generate_dataset
@@ -190,7 +198,8 @@ class Experiment:
             return out
         spec = {"homography": lambda: "homography", "oracle": lambda: "truth",
                 "sparse": lambda: f"sparse:{self.map_dir(place)}", "icdc": lambda: f"depth:{self.depth_dir()}"}[source]()
-        self._timed("correspondences_s", generate_dataset, self.places[place], spec, out, overwrite=True)
+        self._timed("correspondences_s", generate_dataset, self.places[place], spec, out, overwrite=True,
+                    poses=self.frame_poses(place))
         return out
 
     def checkpoint(self, method: str, seed: int) -> Path:
@@ -208,11 +217,13 @@ class Experiment:
         data = [d for d, r in zip(data, reports) if r["pairs"]]
         steps = self.cfg.r2d2_steps if m.family == "r2d2" else self.cfg.silk_steps
         tc = TrainConfig(extractor=m.family, init=str(self.weights) if m.family == "r2d2" else None, steps=steps,
-                         batch=self.cfg.batch, crop=self.cfg.crop, lr=self.cfg.lr, seed=seed,
+                         batch=self.cfg.batch, crop=self.cfg.crop, lr=self.cfg.lr, seed=seed, sampler=self.cfg.sampler,
                          checkpoint_every=max(steps, 1), val_every=max(steps, 1))
         res = self._timed("train_s", train, tc, data, out, overwrite=True)
+        training = {"steps": res["step"], "batch": res["batch"], "crop": res["crop"], "lr": res["lr"],
+                    "pairs_seen": res["pairs_seen"], "sampler": tc.sampler if m.family == "r2d2" else "silk"}
         atomic_write_text(out / "done.json", json.dumps({"step": res["step"], "initial_val": res["initial_val"],
-                                                         "final_val": res["final_val"],
+                                                         "final_val": res["final_val"], "training": training,
                                                          "counters": res["counters"]}, default=float))
         return out / "latest.pt"
 
@@ -249,6 +260,9 @@ class Experiment:
                 runs.append(self.evaluate(method, seed))
             done[method] = {"note": METHODS[method].note, "family": METHODS[method].family,
                             "source": METHODS[method].source, "seeds": runs, **mean_spread(runs)}
+            trained = self.run_dir / "train" / method / "seed0" / "done.json"
+            if METHODS[method].source is not None and trained.is_file():
+                done[method]["training"] = json.loads(trained.read_text()).get("training")
             report = self.report(done, [m for m in order if m not in done], t0)
         return report
 
@@ -293,14 +307,14 @@ class Experiment:
             plot_dataset_pair(datasets[0], self.run_dir / "correspondences.png")
 
 
-def _render_whole(nerf_dir: Path, bag: Path, out: Path, scale: float) -> dict:
+def _render_whole(nerf_dir: Path, bag: Path, out: Path, scale: float, poses: Path | None = None) -> dict:
     """Every frame's depth of ``bag`` rendered into a temporary sibling of ``out`` (DIR/<traj>), renamed
     onto ``out`` when the last frame is written: a killed render leaves only a dead writer's temporary."""
     from icdc_ros.nerf.render import render_bag
 
     with atomic_path(out, "render-depth") as tmp:
         tmp.mkdir()
-        res = render_bag(nerf_dir, bag, tmp, "all", scale, overwrite=True)  # → tmp/<traj>/<cam>/...
+        res = render_bag(nerf_dir, bag, tmp, "all", scale, overwrite=True, poses=poses)  # → tmp/<traj>/<cam>/...
         for p in (tmp / out.name).iterdir():
             p.rename(tmp / p.name)
         (tmp / out.name).rmdir()

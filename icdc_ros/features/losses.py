@@ -15,6 +15,12 @@ For a cross-domain pair (D ≠ D′) there are no repeatability terms and no gra
 reliability output (R enters L_AP,R detached, so only the descriptors learn from it). Two switches
 give the main text's reading instead: ``cross_peaky`` keeps the peakiness term on cross pairs,
 ``cross_reliability_grad`` lets the reliability learn from them.
+
+Two samplers give L_AP,R its query points and negatives: ``ReliabilityLoss`` below (our own: up to
+``n_queries`` of the pair's correspondences, one positive, the other queries' p′ and random points of I′
+as negatives), or naver/r2d2's (``r2d2_sampler.SampledReliabilityLoss``: a grid of queries where the
+dense flow is valid, max-pooled positives, a hard-negative ring, distractors), passed to ``ICDCLoss``
+as ``dense_rel``. Either way the same formula, and the same intra/cross treatment above.
 """
 from __future__ import annotations
 
@@ -142,25 +148,42 @@ class R2D2LossConfig:
 
 
 class ICDCLoss(nn.Module):
-    """L = 1[D = D′]·(L_peaky + L_cosim) + L_AP,R over a batch (mean over pairs); see module docstring."""
+    """L = 1[D = D′]·(L_peaky + L_cosim) + L_AP,R over a batch (mean over pairs); see module docstring.
 
-    def __init__(self, cfg: R2D2LossConfig = R2D2LossConfig()):
+    ``dense_rel`` (an ``r2d2_sampler.SampledReliabilityLoss``): L_AP,R from naver/r2d2's sampler over the
+    pairs' dense flows (``forward``'s ``flows`` / ``valid_j``) instead of ``ReliabilityLoss``."""
+
+    def __init__(self, cfg: R2D2LossConfig = R2D2LossConfig(), dense_rel: nn.Module | None = None):
         super().__init__()
         self.cfg = cfg
         self.peaky, self.cosim = PeakyLoss(cfg.N), CosimLoss()
         self.rel = ReliabilityLoss(cfg.kappa, cfg.nq, cfg.n_queries, cfg.n_random, cfg.neg_dist_px)
+        self.dense_rel = dense_rel
 
     def forward(self, out_i: dict, out_j: dict, matches: list[torch.Tensor], intra: list[bool],
-                generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+                generator: torch.Generator | None = None, flows: torch.Tensor | None = None,
+                valid_j: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+        """``flows`` (B, 2, H, W) and ``valid_j`` (B, H, W): only with ``dense_rel`` (which needs them)."""
         c = self.cfg
         peaky = 0.5 * (self.peaky(out_i["repeatability"]) + self.peaky(out_j["repeatability"]))  # (B,)
         total, parts = [], dict(peaky=0.0, cosim=0.0, rel=0.0, ap=0.0)
+        dense = None
+        if self.dense_rel is not None:
+            if flows is None:
+                raise ValueError("ICDCLoss with the r2d2 sampler needs the pairs' dense flows")
+            detach = torch.tensor([not same and not c.cross_reliability_grad for same in intra])
+            dense = self.dense_rel(out_i["descriptors"], out_j["descriptors"], out_i["reliability"],
+                                   out_j["reliability"], flows, valid_j, detach, generator)
+            parts["queries"] = float(dense[2].float().mean())
         # one unbind per map (not B selects: each select's backward would allocate a full-size gradient)
         D, R, S = (out_i[k].unbind(0) for k in ("descriptors", "reliability", "repeatability"))
         D_p, R_p, S_p = (out_j[k].unbind(0) for k in ("descriptors", "reliability", "repeatability"))
         for b, (m, same) in enumerate(zip(matches, intra)):
-            rel, ap = self.rel(D[b], D_p[b], R[b], R_p[b], m, generator,
-                               detach_reliability=not same and not c.cross_reliability_grad)
+            if dense is not None:
+                rel, ap = dense[0][b], dense[1][b]
+            else:
+                rel, ap = self.rel(D[b], D_p[b], R[b], R_p[b], m, generator,
+                                   detach_reliability=not same and not c.cross_reliability_grad)
             loss = c.w_rel * rel
             if same or c.cross_peaky:
                 loss = loss + c.w_peaky * peaky[b]

@@ -6,7 +6,12 @@
 R2D2 starts from the official weights by default (the paper fine-tunes them; ``--init none`` starts from
 random weights); SiLK starts from scratch (its published weights are not reachable here). Each step
 draws ``batch`` pairs, augments them (``augment.py``) and takes one Adam step (naver/r2d2's lr 1e-4,
-weight decay 5e-4). Everything random is a function of (seed, rank, step), so a resumed run continues
+weight decay 5e-4). ``--sampler`` (R2D2 only; docs/training.md): ``r2d2`` (default) is naver/r2d2's own
+pipeline — its augmentation (``augment.R2D2_AUGMENT``: tilt, pixel noise, colour jitter, scale-matched
+crops) and its AP sampler over the pairs' dense flow (``r2d2_sampler``), with only the losses adapted
+(``ICDCLoss``); ``ours`` samples up to 128 of the correspondences with one positive each
+(``losses.ReliabilityLoss``) and our augmentation (random homography, Gaussian noise). SiLK always
+trains with ours. Everything random is a function of (seed, rank, step), so a resumed run continues
 the same sequence (with a ``--steps`` budget, a run resumed after a kill ends on the weights of an
 uninterrupted one, bit for bit; ``--minutes`` stops where the clock says). ``CKPT_DIR/latest.pt`` is
 always the newest complete checkpoint (written to a temporary file and renamed); ``step_<N>.pt`` keep
@@ -42,16 +47,18 @@ import torch.distributed as dist
 import torch.nn as nn
 from tqdm import tqdm
 
-from icdc_ros.features.augment import AugmentConfig, TrainPair, augment_pair
+from icdc_ros.features.augment import R2D2_AUGMENT, AugmentConfig, TrainPair, augment_pair
 from icdc_ros.features.dataset import CorrespondenceDataset
 from icdc_ros.features.losses import ICDCLoss, R2D2LossConfig
 from icdc_ros.features.r2d2 import R2D2Net, load_r2d2
+from icdc_ros.features.r2d2_sampler import NghSamplerConfig, SampledReliabilityLoss
 from icdc_ros.features.registry import R2D2_DEFAULT_WEIGHTS
 from icdc_ros.features.silk import SiLKLoss, SiLKLossConfig, SiLKNet, arch_dict, load_silk
 from icdc_ros.utils import InputError, atomic_write_bytes, load_weights_only, logger, remove_leftovers
 
 EXTRACTORS = ("r2d2", "silk")
 PRECISIONS = ("auto", "fp32", "bf16")
+SAMPLERS = ("r2d2", "ours")   # R2D2's pipeline: naver/r2d2's (sampler + augmentation) or our own
 # Sized so that a CPU step stays at a few seconds, for training "in minutes" (bench/RESULTS_train.md).
 DEVICE_DEFAULTS = {"cpu": dict(batch=2, crop=128, steps=300, silk_width=0.5),
                    "cuda": dict(batch=8, crop=192, steps=20000, silk_width=1.0)}
@@ -81,6 +88,7 @@ class TrainConfig:
     cross_peaky: bool = False
     cross_reliability_grad: bool = False
     augment: dict = field(default_factory=dict)   # AugmentConfig overrides (scale_range, noise_std, ...)
+    sampler: str = "r2d2"            # R2D2: "r2d2" = naver/r2d2's sampler + augmentation, "ours" = our own
 
     def resolved(self, device: torch.device) -> "TrainConfig":
         d = DEVICE_DEFAULTS["cuda" if device.type == "cuda" else "cpu"]
@@ -88,8 +96,15 @@ class TrainConfig:
                        batch=self.batch or d["batch"], crop=self.crop or d["crop"],
                        silk_width=self.silk_width or d["silk_width"])
 
+    def r2d2_pipeline(self) -> bool:
+        """Does this run use naver/r2d2's sampler and augmentation (R2D2 with ``sampler="r2d2"``)?"""
+        if self.sampler not in SAMPLERS:
+            raise InputError(f"sampler must be one of {SAMPLERS}, got {self.sampler!r}")
+        return self.extractor == "r2d2" and self.sampler == "r2d2"
+
     def augment_config(self) -> AugmentConfig:
-        aug = dict(self.augment)
+        """The augmentation: naver/r2d2's (``R2D2_AUGMENT``) or ours as the base, ``augment`` overriding."""
+        aug = {**(R2D2_AUGMENT if self.r2d2_pipeline() else {}), **self.augment}
         if "scale_range" in aug:
             aug["scale_range"] = tuple(aug["scale_range"])
         return AugmentConfig(crop=int(self.crop), **aug)
@@ -152,7 +167,9 @@ def arch_of(net: nn.Module) -> dict:
 
 def build_loss(cfg: TrainConfig) -> nn.Module:
     if cfg.extractor == "r2d2":
-        return ICDCLoss(R2D2LossConfig(cross_peaky=cfg.cross_peaky, cross_reliability_grad=cfg.cross_reliability_grad))
+        lc = R2D2LossConfig(cross_peaky=cfg.cross_peaky, cross_reliability_grad=cfg.cross_reliability_grad)
+        dense = SampledReliabilityLoss(NghSamplerConfig(), lc.kappa, lc.nq) if cfg.r2d2_pipeline() else None
+        return ICDCLoss(lc, dense_rel=dense)
     return SiLKLoss(SiLKLossConfig())
 
 
@@ -264,7 +281,12 @@ class Trainer:
             out = model(x)
         out = {k: v.float() for k, v in out.items()}
         out_i, out_j = {k: v[:B] for k, v in out.items()}, {k: v[B:] for k, v in out.items()}
-        return self.loss_fn(out_i, out_j, [p.matches.to(self.device) for p in pairs], [p.intra for p in pairs], generator)
+        dense = {}
+        if getattr(self.loss_fn, "dense_rel", None) is not None:
+            dense = dict(flows=torch.stack([p.aflow for p in pairs]).to(self.device),
+                         valid_j=torch.stack([p.valid_j for p in pairs]).to(self.device))
+        return self.loss_fn(out_i, out_j, [p.matches.to(self.device) for p in pairs], [p.intra for p in pairs],
+                            generator, **dense)
 
     def train_step(self, pairs: list[TrainPair]) -> dict | None:
         """One Adam step on ``pairs``; None if skipped (no pairs, or a non-finite loss / gradient)."""
@@ -389,7 +411,9 @@ class Trainer:
         final = (val if val_step == self.step else self.validate()) if self.rank == 0 else None
         if last is None or last["step"] != self.step:
             last = self.save_checkpoint()
-        return dict(step=self.step, initial_val=initial, final_val=final, counters=dict(self.counters),
+        return dict(step=self.step, batch=cfg.batch, crop=cfg.crop, lr=cfg.lr, world=self.world,
+                    pairs_seen=self.step * cfg.batch * self.world,
+                    initial_val=initial, final_val=final, counters=dict(self.counters),
                     skipped=dict(self.dataset.skipped), checkpoint=last, seconds=time.monotonic() - t0,
                     weights_sha256=state_sha256(self.net.state_dict()))
 
@@ -432,6 +456,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mchan", type=int, default=4, help="R2D2 width without --init (official: 4)")
     parser.add_argument("--silk-width", type=float, help="SiLK width multiplier (default: CPU 0.5, CUDA 1)")
     parser.add_argument("--freeze-layers", type=int, default=0, help="R2D2: freeze the first K trunk convs")
+    parser.add_argument("--sampler", choices=SAMPLERS, default=TrainConfig.sampler,
+                        help="R2D2: naver/r2d2's sampler + augmentation (r2d2) or our own (ours); docs/training.md")
     parser.add_argument("--cross-peaky", action="store_true", help="keep L_peaky on cross-domain pairs")
     parser.add_argument("--cross-reliability-grad", action="store_true",
                         help="let the reliability learn from cross-domain pairs (the main text's reading)")
@@ -452,7 +478,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
                        val_every=args.val_every, checkpoint_every=args.checkpoint_every, precision=args.precision,
                        device=args.device, mchan=args.mchan, silk_width=args.silk_width,
                        freeze_layers=args.freeze_layers, cross_peaky=args.cross_peaky,
-                       cross_reliability_grad=args.cross_reliability_grad, augment=aug)
+                       cross_reliability_grad=args.cross_reliability_grad, augment=aug, sampler=args.sampler)
 
 
 def train(cfg: TrainConfig, data_dirs: list, out_dir: str | Path, resume: bool = False, overwrite: bool = False) -> dict:
@@ -478,4 +504,5 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["TrainConfig", "Trainer", "train", "add_arguments", "run", "DEVICE_DEFAULTS", "native_bf16", "state_sha256"]
+__all__ = ["TrainConfig", "Trainer", "train", "add_arguments", "run", "DEVICE_DEFAULTS", "SAMPLERS", "native_bf16",
+           "state_sha256"]

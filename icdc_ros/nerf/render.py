@@ -190,22 +190,41 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, type=Path, metavar="DIR")
     parser.add_argument("--frames", choices=("all", "held-out"), default="all")
     parser.add_argument("--scale", type=float, default=1.0, metavar="S", help="render scale (e.g. 0.5)")
+    parser.add_argument("--poses", type=Path, default=None, metavar="MAP_DIR/joint",
+                        help="render at the refined map's poses (poses.txt or its directory) instead of the bag's "
+                             "camera/pose; frames without a map pose are skipped and counted")
     parser.add_argument("--overwrite", action="store_true")
 
 
 def render_bag(nerf_dir: Path, bag: Path, out: Path, frames: str = "all", scale: float = 1.0,
-               overwrite: bool = False) -> dict:
+               overwrite: bool = False, poses: Path | None = None) -> dict:
     """The library twin of ``icdc render-depth``: depth files of the bag's frames (DESIGN §5) under ``out``
-    (refused when ``out/<traj>`` exists, unless ``overwrite``); returns counts."""
+    (refused when ``out/<traj>`` exists, unless ``overwrite``); returns counts.
+
+    ``poses`` (a map's poses.txt or its directory, :func:`~icdc_ros.correspondence.sources.read_map_poses`):
+    render at the map's poses instead of the bag's ``camera/pose``; frames without a map pose are skipped,
+    counted as ``without_map_pose``."""
     from tqdm import tqdm
 
     if not (0 < scale <= 4):
         raise InputError(f"--scale must be in (0, 4], got {scale}")
     traj = bagio.bag_trajectory(bag)
     check_output_path(Path(out) / traj, overwrite, "render-depth")
+    map_poses = None
+    if poses is not None:
+        from icdc_ros.correspondence.sources import read_map_poses
+
+        map_poses = read_map_poses(poses)
     r = load_renderer(nerf_dir, traj)
     r.check_bag(bag)
     todo = list(bag_frames(bag, frames, r))
+    without_pose = 0
+    if map_poses is not None:
+        n = len(todo)
+        todo = [(name, map_poses[name], cam) for name, _, cam in todo if name in map_poses]
+        without_pose = n - len(todo)
+        if without_pose:
+            logger.warning("%d frames of %s have no pose in %s: not rendered", without_pose, traj, poses)
     misses = 0
     for name, T, cam in tqdm(todo, desc=f"render {traj}"):
         c = cam.scaled(scale)
@@ -213,11 +232,14 @@ def render_bag(nerf_dir: Path, bag: Path, out: Path, frames: str = "all", scale:
         misses += bool(r.last_status)
         write_intrinsics(out, traj, "cam0", c, scale)
     logger.info("%d depth maps of %s → %s (%d without a trained block)", len(todo), traj, out, misses)
-    return {"traj": traj, "frames": len(todo), "without_block": misses}
+    res = {"traj": traj, "frames": len(todo), "without_block": misses}
+    if map_poses is not None:
+        res.update(poses=str(poses), without_map_pose=without_pose)
+    return res
 
 
 def run(args: argparse.Namespace) -> int:
     threads_from_env()
     check_output_path(args.out, args.overwrite, "render-depth")
-    render_bag(args.nerf, args.bag, args.out, args.frames, args.scale, overwrite=True)
+    render_bag(args.nerf, args.bag, args.out, args.frames, args.scale, overwrite=True, poses=args.poses)
     return 0

@@ -15,13 +15,13 @@ class OnlineConfig:
     query_every → 1, map_every → 1."""
 
     render_scale: float = 0.25             # 0.125 left a median 11 matches per pair (most dropped by the crop)
-    train_steps: int = 24                  # extractor_trainer max_steps
+    train_steps: int = 60                  # extractor_trainer max_steps (≥ 60 of 2 × 128²: the experiment-protocol budget)
     batch: int = 2
     crop: int = 128
-    checkpoint_every_steps: int = 24       # also the held-out loss period; one checkpoint (each costs the localizer a map re-description)
+    checkpoint_every_steps: int = 60       # also the held-out loss period; one checkpoint (each costs the localizer a map re-description)
     r2d2_options: dict = field(default_factory=lambda: {"min_size": 64})  # R2D2 pyramid for 200x100 images
-    max_keypoints: int = 1024
-    timeout_s: float = 540.0               # hard bound on the whole graph (the main job's 9 minutes)
+    max_keypoints: int = 256               # the sample's calibrated k (docs/experiment_protocol.md)
+    timeout_s: float = 780.0               # hard bound on the whole graph (inside the main job's 15 minutes)
     lr: float = 1e-4
     seed: int = 0
     device: str = ""                       # cpu | cuda ('' = cuda when present)

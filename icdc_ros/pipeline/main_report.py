@@ -50,6 +50,8 @@ def report_markdown(run_dir: Path, report: dict) -> str:
         L += ["## Online graph", ""] + online_lines(on) + [""]
     L += ["## This run", ""] + methods_tables(report["methods"], "###")
     L += ["", "![CDF](cdf.png)", "", "Cross-domain pairs solid, intra-domain dashed.", ""]
+    if (run_dir / "cdf_domains.png").is_file():
+        L += ["![CDF per domain pair](cdf_domains.png)", "", "The same per domain pair, one line per method.", ""]
     for png, cap in (("correspondences.png", "an iCDC correspondence pair written by the online graph"),):
         if (run_dir / png).is_file():
             L += [f"![{cap}]({png})", "", cap, ""]
