@@ -31,11 +31,12 @@ from icdc_ros.utils import atomic_write_text, cpu_model, load_weights_only, logg
 REPO = Path(__file__).resolve().parents[1]
 
 
-def relative_change(init: dict, final: dict) -> float:
-    """‖θ − θ₀‖ / ‖θ₀‖ over every floating-point parameter and buffer the two state dicts share."""
+def relative_change(init: dict, final: dict, names: set[str]) -> float:
+    """‖θ − θ₀‖ / ‖θ₀‖ over the network's parameters ``names`` (BatchNorm running statistics are buffers, not
+    weights: they drift in train mode whatever the lr, so they stay out)."""
     num = den = 0.0
     for k, v0 in init.items():
-        if k in final and torch.is_floating_point(v0):
+        if k in names and k in final and torch.is_floating_point(v0):
             num += float(((final[k].float() - v0.float()) ** 2).sum())
             den += float((v0.float() ** 2).sum())
     return (num / den) ** 0.5 if den else float("nan")
@@ -43,7 +44,8 @@ def relative_change(init: dict, final: dict) -> float:
 
 def sweep(data: list[Path], lrs: list[float], steps: int, out: Path, sampler: str, weights: Path,
           batch: int | None = None, crop: int | None = None, precision: str = "fp32") -> list[dict]:
-    init = load_r2d2(weights, "cpu").state_dict()
+    net = load_r2d2(weights, "cpu")
+    init, names = net.state_dict(), {n for n, _ in net.named_parameters()}
     rows = []
     for lr in lrs:
         run = out / f"lr_{lr:g}"
@@ -55,7 +57,7 @@ def sweep(data: list[Path], lrs: list[float], steps: int, out: Path, sampler: st
         final = load_weights_only(run / "latest.pt", "training checkpoint")["state_dict"]
         rows.append({"lr": lr, "steps": res["step"], "batch": res["batch"], "crop": res["crop"],
                      "pairs_seen": res["pairs_seen"], "initial_val": res["initial_val"], "final_val": res["final_val"],
-                     "relative_change": relative_change(init, final), "seconds": seconds,
+                     "relative_change": relative_change(init, final, names), "seconds": seconds,
                      "step_s": seconds / max(res["step"], 1), "precision": precision})
         logger.info("lr %g: held-out %.4f → %.4f, ‖θ−θ₀‖/‖θ₀‖ %.4f", lr, res["initial_val"], res["final_val"],
                     rows[-1]["relative_change"])

@@ -29,13 +29,13 @@ import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-import numpy as np
 
 from icdc_ros.benchmark import relative
 from icdc_ros.data.player import find_bags
 from icdc_ros.data.synth import PRESETS, generate
 from icdc_ros.data.synth.domains import PlaceSpec, Preset, TrajectorySpec
 from icdc_ros.experiment.orchestrate import benchmark_options
+from icdc_ros.experiment.report import pair_counts
 from icdc_ros.features.weights import resolve_r2d2_weights
 from icdc_ros.utils import atomic_write_text, cpu_model, logger, setup_logging
 
@@ -102,9 +102,7 @@ def benchmark(bags: list[Path], out: Path, c: Candidate, weights: Path) -> dict:
                       "pairs": sum(r["pairs"] for r in rows if r["intra"])},
             "cross": {"auc20": 100 * t2["cross"]["auc"]["20"], "median_deg": t2["cross"]["median_deg"],
                       "pairs": sum(r["pairs"] for r in rows if not r["intra"])},
-            "keypoints_mean": float(np.mean([p[k] for p in pairs for k in ("keypoints0", "keypoints1")])),
-            "matches_mean": float(np.mean([p["matches"] for p in pairs])),
-            "inliers_mean": float(np.mean([p["inliers"] for p in pairs]))}
+            **pair_counts(pairs)}  # as the experiment's report counts them
 
 
 def targets(real: dict, control: dict) -> dict[str, bool]:
@@ -126,7 +124,10 @@ def run_candidate(c: Candidate, out: Path, weights: Path, seed: int = 0, keep: b
     """Generate the candidate's test place (real and control), benchmark both → OUT/<name>/result.json."""
     f = out / c.name / "result.json"
     if f.is_file():
-        return json.loads(f.read_text())
+        cached = json.loads(f.read_text())
+        if cached["candidate"] == asdict(c) and cached.get("seed") == seed:
+            return cached
+        logger.info("%s: the cached result is of other settings; running it again", c.name)
     t0 = time.time()
     preset = candidate_preset(c)
     test_place = preset.places[-1].name
@@ -194,12 +195,19 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     setup_logging()
     weights = resolve_r2d2_weights(args.r2d2_weights)
-    results = []
     for name in args.candidates:
         logger.info("calibration candidate %s", name)
-        results.append(run_candidate(CANDIDATES[name], args.out, weights, args.seed, args.keep))
-        write_table(results, args.table)
+        run_candidate(CANDIDATES[name], args.out, weights, args.seed, args.keep)
+        write_table(tried(args.out), args.table)
     return 0
+
+
+def tried(out: Path) -> list[dict]:
+    """Every candidate's cached result under ``out`` (this invocation's and earlier ones'), in the order of
+    ``CANDIDATES`` (then by name)."""
+    order = {n: i for i, n in enumerate(CANDIDATES)}
+    found = [json.loads(f.read_text()) for f in out.glob("*/result.json")]
+    return sorted(found, key=lambda r: (order.get(r["candidate"]["name"], len(order)), r["candidate"]["name"]))
 
 
 if __name__ == "__main__":

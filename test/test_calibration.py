@@ -67,7 +67,8 @@ def test_calibration_runs_on_a_tiny_place(repo_root, r2d2_weights, tmp_path):
     assert res["targets"]["pairs"] is False  # 10 frames cannot give 30 pairs per trajectory pair
     again = cal.run_candidate(c, tmp_path / "work", r2d2_weights)  # cached
     assert again == json.loads(json.dumps(res))
-    cal.write_table([res], tmp_path / "table")
+    assert [r["candidate"]["name"] for r in cal.tried(tmp_path / "work")] == ["tiny"]
+    cal.write_table(cal.tried(tmp_path / "work"), tmp_path / "table")
     md = (tmp_path / "table" / "table.md").read_text()
     assert "| tiny | 96×48 | 10 |" in md and "Targets not met" in md
     assert json.loads((tmp_path / "table" / "table.json").read_text())[0]["candidate"]["name"] == "tiny"

@@ -49,6 +49,29 @@ def test_unknown_method_and_single_place_refused(synth_split_dir, synth_test_dir
     assert not (tmp_path / "a").exists() or not (tmp_path / "a" / "report.json").exists()
 
 
+def test_resume_refuses_another_protocol(synth_split_dir, tmp_path):
+    """Every stage's cache is its output file: a run resumed under other settings would mix two protocols."""
+    from dataclasses import replace
+
+    from icdc_ros.data.player import find_bags
+    from icdc_ros.experiment import ExperimentConfig
+    from icdc_ros.experiment.orchestrate import Experiment
+    from icdc_ros.utils import InputError
+
+    bags, _ = find_bags([synth_split_dir / "bags"])
+    cfg = ExperimentConfig(methods=("silk_homography",), seeds=1)
+    first = Experiment(bags, tmp_path / "run", cfg)
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["protocol"] == first.protocol()
+    Experiment(bags, tmp_path / "run", cfg)  # the same settings resume
+    for other in (replace(cfg, keypoint_rule="thresholds"), replace(cfg, poses="bag"), replace(cfg, max_keypoints=64)):
+        with pytest.raises(InputError, match="another protocol"):
+            Experiment(bags, tmp_path / "run", other)
+    (tmp_path / "old").mkdir()  # a run made before the protocol was recorded
+    (tmp_path / "old" / "run.json").write_text(json.dumps({"started_utc": "2026-12-13T20:16:12+00:00"}))
+    with pytest.raises(InputError, match="another protocol"):
+        Experiment(bags, tmp_path / "old", cfg)
+
+
 @pytest.mark.timeout(600)
 def test_experiment_end_to_end(synth_split_dir, r2d2_weights, tmp_path, one_torch_thread):
     """Tiny run of three methods with two seeds: every number of report.json is traceable to the

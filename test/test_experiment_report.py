@@ -133,7 +133,7 @@ def test_gap_reduction_seeds_and_significance():
     # one seed each: nothing to pool, never significant
     per_method = {"r2d2_default": _method("r2d2", [_run(60, 10)]), "r2d2_icdc": _method("r2d2", [_run(70, 50)])}
     assign_gap_reductions(per_method)
-    assert per_method["r2d2_icdc"]["pooled_std_auc20"] is None and per_method["r2d2_icdc"]["significant"] is False
+    assert per_method["r2d2_icdc"]["pooled_std_auc20"] is None and per_method["r2d2_icdc"]["significant"] is None
     assert pooled_std([1.0], [2.0]) is None
 
 

@@ -68,7 +68,22 @@ def evaluate_method(name: str, extractor: str, weights: str | Path | None, test_
             logger.info("%s seed %d: %s benchmark in %.0f s", name, seed, kind, time.time() - t0)
         results[kind] = json.loads(f.read_text())
     return {"relative": summarize_relative(results["relative"]), "absolute": summarize_absolute(results["absolute"]),
-            "absolute_global": summarize_absolute(results["absolute_global"])}
+            "absolute_global": summarize_absolute(results["absolute_global"]), "keypoint_rule": keypoint_rule,
+            "max_keypoints": max_keypoints}
+
+
+def training_of(checkpoint: Path) -> dict:
+    """A trained checkpoint's ``training`` entry of the report: {steps, batch, crop, lr, pairs_seen, sampler}
+    (from the checkpoint's own config and step; pairs_seen counts one rank's batches × the world size when
+    the checkpoint says how many ranks trained)."""
+    from icdc_ros.utils import load_weights_only
+
+    ck = load_weights_only(checkpoint, "training checkpoint")
+    cfg, step = ck.get("config", {}), int(ck["step"])
+    batch = int(cfg.get("batch") or 0)
+    return {"steps": step, "batch": batch, "crop": cfg.get("crop"), "lr": cfg.get("lr"),
+            "pairs_seen": step * batch * int(ck.get("world", 1)),
+            "sampler": cfg.get("sampler") if ck.get("extractor") == "r2d2" else ck.get("extractor")}
 
 
 def benchmark_options(extractor: str, options: dict | None, keypoint_rule: str) -> dict:
@@ -121,11 +136,29 @@ class Experiment:
             poses = "truth" if all(has_truth(b) for b in test_bags) else "map"
         self.bench_poses = poses
         self._default_ex = None
-        run_file = self.run_dir / "run.json"  # when the run began (kept by --resume)
+        run_file = self.run_dir / "run.json"  # when the run began and under which protocol (kept by --resume)
+        protocol = self.protocol()
         if not run_file.is_file():
-            atomic_write_text(run_file, json.dumps({"started_utc": datetime.now(timezone.utc).isoformat(timespec="seconds")}))
-        self.started_utc = json.loads(run_file.read_text())["started_utc"]
+            atomic_write_text(run_file, json.dumps({"started_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                                                    "protocol": protocol}))
+        run = json.loads(run_file.read_text())
+        if run.get("protocol") != protocol:  # every stage's cache is its file: never mix two protocols in one report
+            theirs = run.get("protocol") or {}
+            diff = "; ".join(f"{k}: {theirs.get(k)!r} there, {v!r} now" for k, v in protocol.items() if theirs.get(k) != v)
+            raise InputError(f"{self.run_dir} was made under another protocol ({diff}): resume it with the same "
+                             "settings, or start afresh with --overwrite")
+        self.started_utc = run["started_utc"]
         self.timings: dict[str, float] = self.load_timings()
+
+    PROTOCOL_VERSION = 2  # raised when a stage's output changes meaning (2: keypoint rule, map poses, r2d2 sampler)
+
+    def protocol(self) -> dict:
+        """The settings every cached stage output depends on (``run.json``; ``--resume`` must match them)."""
+        c = self.cfg
+        return {"version": self.PROTOCOL_VERSION, "keypoint_rule": c.keypoint_rule, "max_keypoints": c.max_keypoints,
+                "r2d2_options": dict(c.r2d2_options), "poses": c.poses, "sampler": c.sampler, "lr": c.lr,
+                "r2d2_steps": c.r2d2_steps, "silk_steps": c.silk_steps, "batch": c.batch, "crop": c.crop,
+                "render_scale": c.render_scale, "bench_poses": c.bench_poses}
 
     # stage helpers: each returns its output, skipping work whose output exists
     def _timed(self, key: str, fn, *a, **k):
@@ -198,8 +231,10 @@ class Experiment:
             return out
         spec = {"homography": lambda: "homography", "oracle": lambda: "truth",
                 "sparse": lambda: f"sparse:{self.map_dir(place)}", "icdc": lambda: f"depth:{self.depth_dir()}"}[source]()
-        self._timed("correspondences_s", generate_dataset, self.places[place], spec, out, overwrite=True,
-                    poses=self.frame_poses(place))
+        # the map's poses where the source's depth came from the map (sparse) or was rendered at them (icdc); the
+        # oracle keeps the true poses its true depth belongs to, homography needs none
+        poses = self.frame_poses(place) if source in ("sparse", "icdc") else None
+        self._timed("correspondences_s", generate_dataset, self.places[place], spec, out, overwrite=True, poses=poses)
         return out
 
     def checkpoint(self, method: str, seed: int) -> Path:

@@ -160,7 +160,7 @@ def assign_gap_reductions(per_method: dict[str, dict], min_gap: float = 5.0) -> 
       gap is under ``min_gap``); ``gap_reduction_auc20_std``: their std (ddof 0, as ``mean_spread``);
     - ``cross_auc20_difference`` (method − default, means over seeds), ``pooled_std_auc20`` (the two methods'
       cross AUC@20 over seeds, ``pooled_std``) and ``significant``: True only when the difference's magnitude
-      exceeds twice the pooled std (False when there are too few seeds to pool).
+      exceeds twice the pooled std (None when there are too few seeds to pool: nothing was tested).
 
     The family's reference and methods whose reference did not run get None values and a reason."""
     for method, r in per_method.items():
@@ -187,7 +187,7 @@ def assign_gap_reductions(per_method: dict[str, dict], min_gap: float = 5.0) -> 
         pooled = pooled_std(cross_t, cross_d)
         r.update(gap_reduction_auc20_seeds=seeds, gap_reduction_auc20_std=float(np.std(known)) if known else None,
                  cross_auc20_difference=diff, pooled_std_auc20=pooled,
-                 significant=bool(pooled is not None and abs(diff) > 2 * pooled))
+                 significant=None if pooled is None else bool(abs(diff) > 2 * pooled))
 
 
 # --- grouping per trajectory and domain ------------------------------------------------------------

@@ -96,7 +96,7 @@ class NghSampler(nn.Module):
 
     def __init__(self, cfg: NghSamplerConfig = NghSamplerConfig()):
         super().__init__()
-        if not 0 <= cfg.pos_d < cfg.neg_d <= max(cfg.ngh, cfg.neg_d) or cfg.sub_q == 0:
+        if not 0 <= cfg.pos_d < cfg.neg_d <= cfg.ngh or cfg.sub_q == 0:
             raise ValueError(f"sampler needs 0 <= pos_d < neg_d <= ngh and sub_q != 0, got {cfg}")
         self.cfg = cfg
         pos, ring = _offsets(cfg)

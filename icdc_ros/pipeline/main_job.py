@@ -17,7 +17,7 @@ from icdc_ros.data import bagio
 from icdc_ros.data.player import find_bags
 from icdc_ros.data.summary import plot_overview, summaries_to_json, summarize_bag
 from icdc_ros.experiment.config import ExperimentConfig
-from icdc_ros.experiment.orchestrate import Experiment, evaluate_method
+from icdc_ros.experiment.orchestrate import Experiment, evaluate_method, training_of
 from icdc_ros.experiment.plots import plot_dataset_pair, plot_run_cdf
 from icdc_ros.experiment.report import assign_gap_reductions, mean_spread
 from icdc_ros.pipeline.config import OnlineConfig
@@ -147,6 +147,8 @@ def run_main_job(opts: MainJobOptions, repo: Path, run_graph: Callable[..., dict
                         run_dir / "bench" / m / "seed0", 0, opts.max_keypoints, r2d2_options,
                         keypoint_rule=opts.keypoint_rule)
             methods[m] = {**mean_spread([run]), "seeds": [run], "family": "r2d2", "weights": str(w)}
+            if m == "r2d2_icdc":
+                methods[m]["training"] = training_of(Path(w))
         assign_gap_reductions(methods)
         plot_run_cdf(run_dir, [m for m in methods if "relative" in methods[m]], f"relative pose on {exp.test_place}")
         if (run_dir / "online" / "correspondences").is_dir():
