@@ -5,8 +5,9 @@ its ground-truth depth — beside the accuracy of the SIFT map's points (``bench
     .venv/bin/icdc synth --preset sample_stereo --seed 0 --out .cache/sample_stereo      # the sample's P1, stereo
     .venv/bin/python bench/bench_stereo_depth.py --recordings .cache/sample_stereo/recordings [--traj P1/P1_dusk]
 
-Depth z = f · B / d for disparities d ≥ ``--min-disparity`` px (SGBM semi-global, 5×5 blocks, left-right check
-1 px); valid share, median relative error and the share more than 20 % off, per truth range.
+Depth z = f · B / d for disparities d ≥ ``--min-disparity`` px (``sgbm_depth``'s default, filtered matcher);
+valid share, median relative error and the share more than 20 % off, per truth range. Per domain, plain
+against filtered: ``bench/bench_stereo_quality.py``.
 """
 from __future__ import annotations
 

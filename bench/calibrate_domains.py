@@ -64,6 +64,7 @@ CANDIDATES = {c.name: c for c in (
     Candidate("s200_sev1_k256", 200, 100, 50, 5.0, severity=1.0, max_keypoints=256),
     Candidate("s400_sev05_k512", 400, 200, 60, 5.0, severity=0.5, max_keypoints=512),
     Candidate("s320_sev05_k512", 320, 160, 60, 5.0, severity=0.5, max_keypoints=512),
+    Candidate("s320_sev035_k512", 320, 160, 60, 5.0, severity=0.35, max_keypoints=512),
     Candidate("s400_sev035_k512", 400, 200, 60, 5.0, severity=0.35, max_keypoints=512),
     Candidate("s400_sev07_k512", 400, 200, 60, 5.0, severity=0.7, max_keypoints=512),
     Candidate("s400_sev05_k1024", 400, 200, 60, 5.0, severity=0.5, max_keypoints=1024),

@@ -312,7 +312,7 @@ def test_experiment_killed_resumes_to_a_complete_report(synth_split_dir, tmp_pat
     bench = run / "bench" / "silk_homography" / "seed0"
     summary = {"relative": summarize_relative(json.loads((bench / "relative" / "results.json").read_text()))} | {
         kind: summarize_absolute(json.loads((bench / kind / "results.json").read_text()))
-        for kind in ("absolute", "absolute_global")}
+        for kind in ("absolute", "absolute_global")} | {"keypoint_rule": "top-k", "max_keypoints": 256}
     assert json.loads(json.dumps(summary, default=float)) == rep["methods"]["silk_homography"]["seeds"][0]
     assert json.loads((run / "train" / "silk_homography" / "seed0" / "done.json").read_text())["step"] == 1
     data_report = json.loads((data / "report.json").read_text())

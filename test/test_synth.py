@@ -332,3 +332,20 @@ def test_mip_levels_keep_the_texture_in_place(shape, wrap):
             (dx, dy), _ = cv2.phaseCorrelate(ref, cv2.GaussianBlur(cur, (0, 0), 0.5))
             shift_texels = np.hypot(dx, dy) * step / (res * 2 ** lvl)  # in texels of that level ≈ pixels
             assert shift_texels < 0.08, (shape, wrap, (u0, v0), lvl, shift_texels)
+
+
+def test_both_cameras_of_a_rig_see_one_pair_of_headlights():
+    """At night the lamps hang from the car (cam0's pose): cam1's image lit from cam0's lamps differs from
+    the one lit from its own pose, and rendering cam0 with its own pose as the vehicle changes nothing."""
+    pre = PRESETS["test"]
+    place = build_place("P1", "straight", 40.0, np.random.SeedSequence([0, 0, 0]))
+    tr = plan_trajectory(pre, place, 0, 0, DOMAINS["night"], (), 0)
+    cam, T0 = camera_of(pre), tr.drive.T_w_c[3]
+    T1 = T0.copy()
+    T1[:3, 3] += T0[:3, 0] * 0.3
+    r = Renderer(place, DOMAINS["night"], ())
+    own = r.render(T1, cam, np.random.default_rng(0))[0]
+    car = r.render(T1, cam, np.random.default_rng(0), vehicle_T_w_c=T0)[0]
+    assert np.abs(own.astype(int) - car.astype(int)).mean() > 0.2
+    same = r.render(T0, cam, np.random.default_rng(0), vehicle_T_w_c=T0)[0]
+    assert np.array_equal(same, r.render(T0, cam, np.random.default_rng(0))[0])

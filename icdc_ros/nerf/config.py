@@ -71,6 +71,7 @@ class NerfConfig:
     stereo_disparity_sigma_px: float = 0.3
     stereo_consistency_px: float = 0.0   # > 0: keep SGBM pixels that a neighbouring stereo frame sees alike
     stereo_filter: bool = True           # dark-image filters of SGBM (icdc_ros.nerf.stereo.sgbm_depth)
+    stereo_consistency_min_share: float = 0.05   # fewer of a frame's pixels confirmed: it keeps them all
     runs: int = 1                     # runs per try, each on a slightly transformed scene (paper: several)
     max_tries: int = 3                # tries (of `runs` runs) before the block is abandoned
     keypoint_error_threshold_m: float = 1.0  # a run is good when its mean keypoint depth error is below this

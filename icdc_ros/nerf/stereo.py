@@ -139,8 +139,11 @@ def seen_by_neighbours(depth: list[np.ndarray], T_w_c: list[np.ndarray], k: int,
 def stereo_depth_points(fr, idx: list[int], cfg, seed: int = 0) -> list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]:
     """Per cam0 frame of ``idx`` whose cam1 image (same stamp) is in ``idx`` too: (i, uv N×2, z N, σ_z N) of up
     to ``cfg.stereo_points_per_frame`` pixels drawn uniformly from the valid SGBM depth in [near_m, far_m]
-    (with ``cfg.stereo_consistency_px`` > 0, only pixels that the previous or next stereo frame sees alike).
-    Empty when the trajectory is mono, its rig is not rectified (a warning) or the option is 0."""
+    (with ``cfg.stereo_consistency_px`` > 0, only pixels that the previous or next stereo frame sees alike,
+    unless they are under ``cfg.stereo_consistency_min_share`` of its valid pixels: then the frame keeps them all,
+    so that no stereo frame loses its supervision to a missing neighbour or an off pose). SGBM is filtered unless
+    ``cfg.stereo_filter`` is off. Empty when the trajectory is mono, its rig is not rectified (a warning) or
+    the option is 0."""
     n = cfg.stereo_points_per_frame
     if n <= 0:
         return []
@@ -162,8 +165,13 @@ def stereo_depth_points(fr, idx: list[int], cfg, seed: int = 0) -> list[tuple[in
         cam, B, z = fr.cameras[i], base[k], depth[k]
         ok = np.isfinite(z) & (z >= cfg.near_m) & (z <= cfg.far_m)
         if cfg.stereo_consistency_px > 0:
-            ok &= seen_by_neighbours(depth, [fr.T_w_c[p] for p, _ in pairs], k, cam, cam.fx * B,
-                                     cfg.stereo_consistency_px)
+            seen = ok & seen_by_neighbours(depth, [fr.T_w_c[p] for p, _ in pairs], k, cam, cam.fx * B,
+                                           cfg.stereo_consistency_px)
+            if seen.sum() >= cfg.stereo_consistency_min_share * ok.sum():
+                ok = seen
+            else:   # no neighbour, or a pose too far off to confirm anything: the frame's own filtered depth
+                logger.debug("%s: %s: %d of %d stereo pixels confirmed by a neighbour: all kept", fr.traj,
+                             fr.names[i], int(seen.sum()), int(ok.sum()))
         ys, xs = np.nonzero(ok)
         if not len(ys):
             continue

@@ -126,7 +126,7 @@ def write_recording(rec: Path, tr: TrajectoryTruth, renderer: Renderer, cam: Pin
         cv2.imwrite(str(rec / f"undistorted_images/cam0/{stamps[i]}.png"), img, [cv2.IMWRITE_PNG_COMPRESSION, 3])
         np.save(rec / f"ground_truth/depth/cam0/{stamps[i]}.npy", round_mantissa(depth, preset.depth_bits))
         if preset.stereo:
-            img1, _, _ = renderer.render(T1[i], cam, rng, supersample)
+            img1, _, _ = renderer.render(T1[i], cam, rng, supersample, vehicle_T_w_c=T[i])  # one car, one pair of lamps
             cv2.imwrite(str(rec / f"undistorted_images/cam1/{stamps[i]}.png"), img1, [cv2.IMWRITE_PNG_COMPRESSION, 3])
     d = tr.domain
     (rec / "times.txt").write_text("".join(f"{s} {_fmt_s(int(s))}0 {d.exposure_s:.10f}\n" for s in stamps))

@@ -283,10 +283,11 @@ class Renderer:
         return p, n, albedo, emitted, cover, footprint
 
     def render(self, T_w_c: np.ndarray, cam: PinholeCamera, rng: np.random.Generator,
-               supersample: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+               supersample: int = 1, vehicle_T_w_c: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(mono8 image H×W, z-depth float32 H×W with NaN for sky, primitive ids int32 H×W:
         index into ``place.prims``, −2 ground, −1 sky). With ``supersample`` = s the image averages
-        s×s rays per pixel; depth and ids are always those of the pixel-centre ray."""
+        s×s rays per pixel; depth and ids are always those of the pixel-centre ray. ``vehicle_T_w_c``: the
+        pose the headlights hang from (cam0's, for both cameras of a rig; default: the rendering camera's)."""
         dom = self.domain
         o, d, t, hit, ground = self.trace(T_w_c, cam)
         ids = torch.where(ground, torch.full_like(hit, GROUND_ID),
@@ -297,7 +298,7 @@ class Renderer:
             o, d, t, hit, ground = self.trace(T_w_c, scam)
         else:
             scam = cam
-        rad = self._radiance(o, d, t, hit, ground, scam, T_w_c)
+        rad = self._radiance(o, d, t, hit, ground, scam, T_w_c if vehicle_T_w_c is None else vehicle_T_w_c)
         img = rad.reshape(scam.height, scam.width).cpu().numpy().astype(np.float32)
         if supersample > 1:
             img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
@@ -314,7 +315,7 @@ class Renderer:
         return (image, depth.reshape(H, W).cpu().numpy().astype(np.float32),
                 ids.reshape(H, W).cpu().numpy().astype(np.int32))
 
-    def _radiance(self, o, d, t, hit, ground, cam: PinholeCamera, T_w_c: np.ndarray) -> torch.Tensor:
+    def _radiance(self, o, d, t, hit, ground, cam: PinholeCamera, vehicle_T_w_c: np.ndarray) -> torch.Tensor:
         dom = self.domain
         rad = torch.empty_like(t)
         sky = ~torch.isfinite(t)
@@ -347,9 +348,9 @@ class Renderer:
                 lam = lam * vis
             light = light + dom.sun * lam
         if dom.headlights > 0:
-            lamp = torch.as_tensor(T_w_c[:3, 3], dtype=torch.float32, device=p.device) - torch.tensor(
+            lamp = torch.as_tensor(vehicle_T_w_c[:3, 3], dtype=torch.float32, device=p.device) - torch.tensor(
                 [0.0, 0.0, 0.85], device=p.device)
-            fwd = torch.as_tensor(T_w_c[:3, 2], dtype=torch.float32, device=p.device)
+            fwd = torch.as_tensor(vehicle_T_w_c[:3, 2], dtype=torch.float32, device=p.device)
             lv = lamp - p
             dist2 = (lv ** 2).sum(1)
             lv = lv / dist2.sqrt()[:, None]
