@@ -35,19 +35,24 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q --timeout=600 --durations=15 test
 
-# Regenerate the committed sample in bags/ (see README): the bags, then the NeRF blocks of the
-# training places P1, P2 (`sample-nerf`: 14 min on the idle 2-core CPU, --steps 800 per block, the same
-# blocks whatever the load; abandoned blocks are retried).
+# Regenerate the committed sample in bags/ (see README): `make sample` writes the bags only; `make sample-nerf`
+# trains the NeRF blocks of the training places P1, P2 (--steps per block: the same blocks whatever the load;
+# abandoned blocks are retried). SAMPLE_PRESET=sample_next: the calibrated stereo sample (bench/RESULTS_sample.md,
+# png camera images: the bags' budget), whose blocks train with stereo depth and the two-view check.
+SAMPLE_PRESET ?= sample
+SAMPLE_COMPRESSED := $(if $(filter sample,$(SAMPLE_PRESET)),,--compressed png)
+NERF_STEPS ?= 800
+NERF_CONFIG ?= {"stereo_consistency_px": 0.5}
 sample: $(STAMP)
-	rm -rf .cache/sample && $(VENV)/bin/icdc synth --preset sample --seed 0 --out .cache/sample
+	rm -rf .cache/sample && $(VENV)/bin/icdc synth --preset $(SAMPLE_PRESET) --seed 0 --out .cache/sample $(SAMPLE_COMPRESSED)
 	rm -rf bags && mkdir -p bags && cp -r .cache/sample/bags/* bags/
-	$(MAKE) sample-nerf
 
 sample-nerf: $(STAMP)
 	for p in P1 P2; do $(VENV)/bin/icdc refine-map --bags bags/$$p/* --out .cache/sample_maps/$$p --overwrite \
 	  || exit 1; done
 	for p in P1 P2; do ICDC_TORCH_THREADS=1 $(VENV)/bin/icdc train-nerf --bags bags/$$p/* --map .cache/sample_maps/$$p \
-	  --out bags/nerf/$$p --steps 800 --holdout-every 10 --overwrite --retry-abandoned & done; wait
+	  --out bags/nerf/$$p --steps $(NERF_STEPS) --holdout-every 10 --config '$(NERF_CONFIG)' --overwrite \
+	  --retry-abandoned & done; wait
 
 # Benchmarks (figures in the README). The R2D2 one compares against a checkout of naver/r2d2
 # outside this tree: make bench R2D2_OFFICIAL=/tmp/r2d2_official

@@ -55,6 +55,7 @@ class Candidate:
     min_size: int = 64          # R2D2 pyramid: smallest level's longest side
     keypoint_rule: str = "top-k"
     base: str = "sample"        # the preset whose places and test place are used
+    night_severity: float | None = None  # night's own severity (None: ``severity``), in every place
 
 
 CANDIDATES = {c.name: c for c in (
@@ -66,6 +67,13 @@ CANDIDATES = {c.name: c for c in (
     Candidate("s320_sev05_k512", 320, 160, 60, 5.0, severity=0.5, max_keypoints=512),
     Candidate("s320_sev035_k512", 320, 160, 60, 5.0, severity=0.35, max_keypoints=512),
     Candidate("s400_sev035_k512", 400, 200, 60, 5.0, severity=0.35, max_keypoints=512),
+    # the bags' budget (≤ 50 MB with the blocks) holds 50 frames per trajectory at 320×160 (png camera images)
+    Candidate("s320_sev035_k512_f50", 320, 160, 50, 5.0, severity=0.35, max_keypoints=512),
+    # night is the one trajectory whose intra-domain AUC@20 stays under 80 %: night alone at a lower severity
+    Candidate("s320_sev035_n02_f50", 320, 160, 50, 5.0, severity=0.35, max_keypoints=512, night_severity=0.2),
+    Candidate("s320_sev035_n01_f50", 320, 160, 50, 5.0, severity=0.35, max_keypoints=512, night_severity=0.1),
+    # 400×200 fits the budget only with 40 frames per trajectory
+    Candidate("s400_sev035_k512_f40", 400, 200, 40, 5.0, severity=0.35, max_keypoints=512),
     Candidate("s400_sev07_k512", 400, 200, 60, 5.0, severity=0.7, max_keypoints=512),
     Candidate("s400_sev05_k1024", 400, 200, 60, 5.0, severity=0.5, max_keypoints=1024),
     Candidate("tiny", 96, 48, 10, 10.0, 16.0, severity=0.5, max_keypoints=128, min_size=32, base="test_split"),
@@ -86,7 +94,8 @@ def control_preset(preset: Preset, place: str) -> Preset:
 
 def candidate_preset(c: Candidate) -> Preset:
     return replace(PRESETS[c.base], name=f"calib_{c.name}", width=c.width, height=c.height, frames=c.frames,
-                   rate_hz=c.rate_hz, length_m=c.length_m, severity=c.severity, stereo=False)
+                   rate_hz=c.rate_hz, length_m=c.length_m, severity=c.severity, stereo=False,
+                   domain_severity=() if c.night_severity is None else (("night", c.night_severity),))
 
 
 def benchmark(bags: list[Path], out: Path, c: Candidate, weights: Path) -> dict:
@@ -126,7 +135,9 @@ def run_candidate(c: Candidate, out: Path, weights: Path, seed: int = 0, keep: b
     f = out / c.name / "result.json"
     if f.is_file():
         cached = json.loads(f.read_text())
-        if cached["candidate"] == asdict(c) and cached.get("seed") == seed:
+        # a field added since reads as its default (None) in an older result
+        settings = {k: v for k, v in asdict(c).items() if v is not None or k in cached["candidate"]}
+        if cached["candidate"] == settings and cached.get("seed") == seed:
             return cached
         logger.info("%s: the cached result is of other settings; running it again", c.name)
     t0 = time.time()
@@ -149,6 +160,10 @@ def run_candidate(c: Candidate, out: Path, weights: Path, seed: int = 0, keep: b
     return result
 
 
+def _night(c: dict) -> str:
+    return "" if c.get("night_severity") is None else f" (night {c['night_severity']:g})"
+
+
 def _short(traj: str) -> str:
     return traj.split("_", 1)[-1]
 
@@ -167,7 +182,7 @@ def write_table(results: list[dict], table_dir: Path) -> None:
         c, re, ct = r["candidate"], r["real"], r["control"]
         met = sum(r["targets"].values())
         lines.append(f"| {c['name']} | {c['width']}×{c['height']} | {c['frames']} | {c['rate_hz']:g} Hz | "
-                     f"{c['severity']:g} | {c['max_keypoints']} | {re['keypoints_mean']:.0f} / {re['matches_mean']:.0f} / "
+                     f"{c['severity']:g}{_night(c)} | {c['max_keypoints']} | {re['keypoints_mean']:.0f} / {re['matches_mean']:.0f} / "
                      f"{re['inliers_mean']:.0f} | {re['intra']['auc20']:.1f} / {re['intra']['median_deg']:.2f} | "
                      f"{re['cross']['auc20']:.1f} / {re['cross']['median_deg']:.2f} | {ct['intra']['auc20']:.1f} / "
                      f"{ct['cross']['auc20']:.1f} | {re['intra']['pairs']} / {re['cross']['pairs']} | "

@@ -36,6 +36,9 @@ def test_severity_moves_towards_neutral_and_keeps_the_kind():
     assert sunny.shadows and sunny.sun > 0 and sunny.sun_azimuth_deg == DOMAINS["sunny"].sun_azimuth_deg
     with pytest.raises(ValueError):
         with_severity(night, 0.0)
+    pre = replace(PRESETS["sample"], severity=0.35, domain_severity=(("night", 0.2),))
+    assert pre.domain("night") == with_severity(night, 0.2) and pre.domain("snow") == with_severity(DOMAINS["snow"], 0.35)
+    assert PRESETS["sample"].domain("night") is night  # the committed sample: every domain as defined
 
 
 def test_only_places_and_named_trajectories(tmp_path):

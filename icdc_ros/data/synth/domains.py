@@ -127,11 +127,13 @@ class Preset:
     baseline_m: float = 0.3
     gnss_fraction: float = 0.22
     depth_bits: int = 23  # float32 mantissa bits kept in the depth truth (23 = exact float32)
-    severity: float = 1.0  # of every domain, every place (``with_severity``)
+    severity: float = 1.0  # of every domain, every place (``with_severity``) ...
+    domain_severity: tuple[tuple[str, float], ...] = ()  # ... but these domains' own, e.g. (("night", 0.2),)
 
     def domain(self, name: str) -> Domain:
-        """The domain ``name`` as this preset renders it (at the preset's severity)."""
-        return with_severity(DOMAINS[name], self.severity)
+        """The domain ``name`` as this preset renders it (at its severity: the domain's own, else the preset's),
+        the same in every place."""
+        return with_severity(DOMAINS[name], dict(self.domain_severity).get(name, self.severity))
 
 
 PRESETS: dict[str, Preset] = {p.name: p for p in (
@@ -143,6 +145,12 @@ PRESETS: dict[str, Preset] = {p.name: p for p in (
     # the sample's first place with both cameras (same poses and depth truth as the sample's P1; cam0 images
     # equal up to sensor noise): stereo depth supervision of NeRFs at the sample's scale (RESULTS_correspondences)
     Preset("sample_stereo", 200, 100, 50, 110.0, rate_hz=5.0, stereo=True, depth_bits=11, places=PLACES[:1]),
+    # the calibrated sample (bench/calibrate_domains.py candidate s400_sev035_k512_f40, bench/RESULTS_sample.md):
+    # the official R2D2 in the paper's regime on the test place at 400×200 with every domain at severity 0.35
+    # (k = 512 keypoints), both cameras, 40 frames at 5 Hz; depth truth rounded to 7 mantissa bits (≤ 0.4 %,
+    # 4 cm at 10 m) and png camera images (`make sample SAMPLE_PRESET=sample_next`) so that bags + blocks fit
+    # bags/'s 50 MB
+    Preset("sample_next", 400, 200, 40, 110.0, rate_hz=5.0, stereo=True, depth_bits=7, severity=0.35),
     Preset("default", 400, 200, 100, 110.0, rate_hz=10.0),
     Preset("test", 96, 48, 8, 14.0, rate_hz=10.0,
            places=(PlaceSpec("P1", "straight", (TrajectorySpec("sunny"), TrajectorySpec("snow", ("barrier",)))),)),
