@@ -42,7 +42,7 @@ test: $(STAMP)
 SAMPLE_PRESET ?= sample
 SAMPLE_COMPRESSED := $(if $(filter sample,$(SAMPLE_PRESET)),,--compressed png)
 NERF_STEPS ?= 800
-NERF_CONFIG ?= {"stereo_consistency_px": 0.5}
+NERF_CONFIG ?= config/nerf_sample.json
 sample: $(STAMP)
 	rm -rf .cache/sample && $(VENV)/bin/icdc synth --preset $(SAMPLE_PRESET) --seed 0 --out .cache/sample $(SAMPLE_COMPRESSED)
 	rm -rf bags && mkdir -p bags && cp -r .cache/sample/bags/* bags/
@@ -51,7 +51,7 @@ sample-nerf: $(STAMP)
 	for p in P1 P2; do $(VENV)/bin/icdc refine-map --bags bags/$$p/* --out .cache/sample_maps/$$p --overwrite \
 	  || exit 1; done
 	for p in P1 P2; do ICDC_TORCH_THREADS=1 $(VENV)/bin/icdc train-nerf --bags bags/$$p/* --map .cache/sample_maps/$$p \
-	  --out bags/nerf/$$p --steps $(NERF_STEPS) --holdout-every 10 --config '$(NERF_CONFIG)' --overwrite \
+	  --out bags/nerf/$$p --steps $(NERF_STEPS) --holdout-every 10 --config $(NERF_CONFIG) --overwrite \
 	  --retry-abandoned & done; wait
 
 # Benchmarks (figures in the README). The R2D2 one compares against a checkout of naver/r2d2
