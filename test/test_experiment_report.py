@@ -226,7 +226,7 @@ def test_main_report_has_the_same_tables(tmp_path):
     methods = {m: plain(r) for m, r in one.items()}
     assert methods["r2d2_icdc"]["relative"]["cross"]["auc20"] == pytest.approx(
         per_method["r2d2_icdc"]["seeds"][0]["relative"]["cross"]["auc20"])
-    assert methods["r2d2_icdc"]["keypoints_mean"] == 300 and methods["r2d2_icdc"]["significant"] is False
+    assert methods["r2d2_icdc"]["keypoints_mean"] == 300 and methods["r2d2_icdc"]["significant"] is None  # one seed: untested
     report = {"name": "run", "started_utc": "t", "machine": "m", "commit": "c", "elapsed_s": 1.0, "timings_s": {},
               "train_places": ["P1"], "test_place": "P3", "methods": methods, "bags": []}
     md = main_markdown(tmp_path, report)

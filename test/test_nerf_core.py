@@ -260,13 +260,13 @@ def test_render_and_eval_cli(trained, tmp_path):
 
     root, _ = trained
     out = tmp_path / "depth"
-    assert render.run(Namespace(nerf=root / "nerf", bag=BAG, out=out, frames="held-out", scale=0.5, overwrite=False)) == 0
+    assert render.run(Namespace(nerf=root / "nerf", bag=BAG, out=out, frames="held-out", scale=0.5, overwrite=False, poses=None)) == 0
     files = sorted((out / "P1_sunny" / "cam0").glob("*.npy"))
     assert len(files) == 10
     K = json.loads((out / "P1_sunny" / "cam0" / "intrinsics.json").read_text())
     assert (K["width"], K["height"]) == (100, 50) and np.load(files[0]).dtype == np.float32
     with pytest.raises(InputError, match="exists"):
-        render.run(Namespace(nerf=root / "nerf", bag=BAG, out=out, frames="held-out", scale=0.5, overwrite=False))
+        render.run(Namespace(nerf=root / "nerf", bag=BAG, out=out, frames="held-out", scale=0.5, overwrite=False, poses=None))
     rep = evaluate.evaluate(root / "nerf", BAG, tmp_path / "eval", max_frames=3)
     s = rep["summary"]["block_000"]
     assert s["crossing_le20m"]["coverage"] > 0.5 and s["crossing_le20m"]["median_abs_m"] < 10.0
