@@ -35,7 +35,7 @@ from icdc_ros.data.player import find_bags
 from icdc_ros.data.synth import PRESETS, generate
 from icdc_ros.data.synth.domains import PlaceSpec, Preset, TrajectorySpec
 from icdc_ros.experiment.orchestrate import benchmark_options
-from icdc_ros.experiment.report import pair_counts
+from icdc_ros.experiment.report import summarize_relative
 from icdc_ros.features.weights import resolve_r2d2_weights
 from icdc_ros.utils import atomic_write_text, cpu_model, logger, setup_logging
 
@@ -103,16 +103,9 @@ def benchmark(bags: list[Path], out: Path, c: Candidate, weights: Path) -> dict:
     opts = benchmark_options("r2d2", {"min_size": c.min_size}, c.keypoint_rule)
     res = relative.main(bags, "truth", out, "r2d2", str(weights), c.max_keypoints, overwrite=True,
                         extractor_options=opts)
-    pairs = res["pairs"]
-    rows = [{"reference": r["reference"], "query": r["query"], "intra": r["intra"], "pairs": r["pairs"],
-             "median_deg": r["median_deg"], "auc20": 100 * r["auc"]["20"]} for r in res["trajectory_pairs"]]
-    t2 = res["table2"]
-    return {"rows": rows,
-            "intra": {"auc20": 100 * t2["intra"]["auc"]["20"], "median_deg": t2["intra"]["median_deg"],
-                      "pairs": sum(r["pairs"] for r in rows if r["intra"])},
-            "cross": {"auc20": 100 * t2["cross"]["auc"]["20"], "median_deg": t2["cross"]["median_deg"],
-                      "pairs": sum(r["pairs"] for r in rows if not r["intra"])},
-            **pair_counts(pairs)}  # as the experiment's report counts them
+    s = summarize_relative(res)  # the experiment report's own summary (AUCs in %, counts per image / pair)
+    return {"rows": s["per_trajectory_pair"], "intra": s["intra"], "cross": s["cross"],
+            **{k: s[k] for k in ("keypoints_mean", "matches_mean", "inliers_mean")}}
 
 
 def targets(real: dict, control: dict) -> dict[str, bool]:

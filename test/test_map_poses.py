@@ -10,7 +10,7 @@ import pytest
 
 from icdc_ros.cli import main as icdc
 from icdc_ros.correspondence.generate import bag_frames, generate_dataset
-from icdc_ros.correspondence.sources import read_map_poses
+from icdc_ros.data.poses_io import read_map_poses
 from icdc_ros.data.poses_io import write_poses_txt
 from icdc_ros.features.dataset import CorrespondenceDataset
 from icdc_ros.geometry.training_stream import TrainingRule

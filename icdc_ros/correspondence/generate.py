@@ -27,8 +27,9 @@ import numpy as np
 from icdc_ros.correspondence.dataset import write_frame, write_pair
 from icdc_ros.correspondence.dense import ALPHA_PX, BETA_M, dense_correspondences
 from icdc_ros.correspondence.sources import (SOURCES, DenseDepthSource, Frame, HomographySource, PairResult, PairSource,
-                                             make_source, read_map_poses)
+                                             make_source)
 from icdc_ros.data import bagio
+from icdc_ros.data.poses_io import read_map_poses
 from icdc_ros.data.sync import TimeSynchronizer
 from icdc_ros.geometry.training_stream import StreamFrame, TrainingRule, TrainingStream
 from icdc_ros.utils import InputError, atomic_path, atomic_write_text, check_output_path, logger
@@ -176,7 +177,7 @@ def generate_dataset(bags: list[Path], source_spec: str, out: Path, alpha_px: fl
     """The library twin of ``icdc correspondences``: frames of ``bags`` (in order) through the streaming pair
     rule and ``source_spec`` into the dataset ``out`` (written atomically); returns its report.
 
-    ``poses`` (a map's poses.txt or its directory, :func:`~icdc_ros.correspondence.sources.read_map_poses`):
+    ``poses`` (a map's poses.txt or its directory, :func:`~icdc_ros.data.poses_io.read_map_poses`):
     every frame takes its pose from there instead of ``pose_topic`` (pair selection and reprojection alike);
     frames without a map pose are skipped, counted in the report's ``frames_without_map_pose``."""
     from tqdm import tqdm

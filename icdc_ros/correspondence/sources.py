@@ -103,21 +103,6 @@ class PairSource(Protocol):
     def correspond(self, fi: Frame, fj: Frame) -> PairResult: ...
 
 
-def read_map_poses(path: Path) -> dict[str, np.ndarray]:
-    """{frame identity: T_w_c} of a map: ``path`` is a poses.txt, a directory holding one (``MAP_DIR/joint``)
-    or a map directory holding ``joint/poses.txt``. What ``--poses`` of ``icdc render-depth`` and ``icdc
-    correspondences`` reads, so that depth is rendered at, and matches reprojected with, the refined poses."""
-    from icdc_ros.data.poses_io import read_poses_txt
-
-    p = Path(path)
-    if p.is_dir():
-        p = next((c for c in (p / "poses.txt", p / "joint" / "poses.txt") if c.is_file()), p / "poses.txt")
-    poses = read_poses_txt(p)
-    if not poses:
-        raise InputError(f"--poses {path}: {p} holds no pose")
-    return poses
-
-
 # --- depth sources ---------------------------------------------------------------------------------
 
 DepthFn = Callable[[Frame], "tuple[np.ndarray, PinholeCamera] | None"]

@@ -34,6 +34,19 @@ def read_poses_txt(path: Path) -> dict[str, np.ndarray]:
     return poses
 
 
+def read_map_poses(path: Path) -> dict[str, np.ndarray]:
+    """{frame identity: T_w_c} of a map: ``path`` is a poses.txt, a directory holding one (``MAP_DIR/joint``)
+    or a map directory holding ``joint/poses.txt``. What ``--poses`` of ``icdc render-depth`` and ``icdc
+    correspondences`` reads, so that depth is rendered at, and matches reprojected with, the refined poses."""
+    p = Path(path)
+    if p.is_dir():
+        p = next((c for c in (p / "poses.txt", p / "joint" / "poses.txt") if c.is_file()), p / "poses.txt")
+    poses = read_poses_txt(p)
+    if not poses:
+        raise InputError(f"--poses {path}: {p} holds no pose")
+    return poses
+
+
 def write_poses_txt(path: Path, poses: Mapping[str, np.ndarray], comment: str = "") -> None:
     """Write {frame identity: T_w_c} atomically, in the mapping's order."""
     head = "# frame_identity tx ty tz qx qy qz qw (T_w_c, camera-to-world)\n"

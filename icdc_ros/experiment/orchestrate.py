@@ -74,8 +74,8 @@ def evaluate_method(name: str, extractor: str, weights: str | Path | None, test_
 
 def training_of(checkpoint: Path) -> dict:
     """A trained checkpoint's ``training`` entry of the report: {steps, batch, crop, lr, pairs_seen, sampler}
-    (from the checkpoint's own config and step; pairs_seen counts one rank's batches × the world size when
-    the checkpoint says how many ranks trained)."""
+    from the checkpoint's own config, step and world size (the experiment's runs and the main job's online
+    trainer alike; pairs_seen = steps × batch per rank × ranks)."""
     from icdc_ros.utils import load_weights_only
 
     ck = load_weights_only(checkpoint, "training checkpoint")
@@ -255,10 +255,9 @@ class Experiment:
                          batch=self.cfg.batch, crop=self.cfg.crop, lr=self.cfg.lr, seed=seed, sampler=self.cfg.sampler,
                          checkpoint_every=max(steps, 1), val_every=max(steps, 1))
         res = self._timed("train_s", train, tc, data, out, overwrite=True)
-        training = {"steps": res["step"], "batch": res["batch"], "crop": res["crop"], "lr": res["lr"],
-                    "pairs_seen": res["pairs_seen"], "sampler": tc.sampler if m.family == "r2d2" else "silk"}
         atomic_write_text(out / "done.json", json.dumps({"step": res["step"], "initial_val": res["initial_val"],
-                                                         "final_val": res["final_val"], "training": training,
+                                                         "final_val": res["final_val"],
+                                                         "training": training_of(out / "latest.pt"),
                                                          "counters": res["counters"]}, default=float))
         return out / "latest.pt"
 

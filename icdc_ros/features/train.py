@@ -17,7 +17,7 @@ uninterrupted one, bit for bit; ``--minutes`` stops where the clock says). ``CKP
 always the newest complete checkpoint (written to a temporary file and renamed); ``step_<N>.pt`` keep
 the last few. A checkpoint holds only tensors and plain values (``torch.load(weights_only=True)``):
 ``extractor``, ``arch`` (R2D2: mchan, dim — what ``load_r2d2`` reads) or ``silk_arch``, ``state_dict``,
-``optimizer``, ``step``, ``config``, ``counters``, ``history`` ([step, held-out loss] rows). Held-out
+``optimizer``, ``step``, ``world`` (ranks), ``config``, ``counters``, ``history`` ([step, held-out loss] rows). Held-out
 loss: a fixed, deterministically augmented set of held-out pairs (``dataset.is_held_out``), in eval
 mode, logged at the start and every ``val_every`` steps.
 
@@ -347,7 +347,7 @@ class Trainer:
 
     def checkpoint_dict(self) -> dict:
         return dict(extractor=self.cfg.extractor, **arch_of(self.net), state_dict=self.net.state_dict(),
-                    optimizer=self.opt.state_dict(), step=self.step, config=_plain(asdict(self.cfg)),
+                    optimizer=self.opt.state_dict(), step=self.step, world=self.world, config=_plain(asdict(self.cfg)),
                     counters=dict(self.counters), history=[list(map(float, h)) for h in self.history])
 
     def save_checkpoint(self) -> dict | None:

@@ -201,7 +201,7 @@ def render_bag(nerf_dir: Path, bag: Path, out: Path, frames: str = "all", scale:
     """The library twin of ``icdc render-depth``: depth files of the bag's frames (DESIGN §5) under ``out``
     (refused when ``out/<traj>`` exists, unless ``overwrite``); returns counts.
 
-    ``poses`` (a map's poses.txt or its directory, :func:`~icdc_ros.correspondence.sources.read_map_poses`):
+    ``poses`` (a map's poses.txt or its directory, :func:`~icdc_ros.data.poses_io.read_map_poses`):
     render at the map's poses instead of the bag's ``camera/pose``; frames without a map pose are skipped,
     counted as ``without_map_pose``."""
     from tqdm import tqdm
@@ -212,7 +212,7 @@ def render_bag(nerf_dir: Path, bag: Path, out: Path, frames: str = "all", scale:
     check_output_path(Path(out) / traj, overwrite, "render-depth")
     map_poses = None
     if poses is not None:
-        from icdc_ros.correspondence.sources import read_map_poses
+        from icdc_ros.data.poses_io import read_map_poses
 
         map_poses = read_map_poses(poses)
     r = load_renderer(nerf_dir, traj)
