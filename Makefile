@@ -39,9 +39,9 @@ test: $(STAMP)
 # trains the NeRF blocks of the training places P1, P2 (--steps per block: the same blocks whatever the load;
 # abandoned blocks are retried). SAMPLE_PRESET=sample_next: the calibrated stereo sample (bench/RESULTS_sample.md,
 # png camera images: the bags' budget), whose blocks train with stereo depth and the two-view check.
-SAMPLE_PRESET ?= sample
+SAMPLE_PRESET ?= sample_next
 SAMPLE_COMPRESSED := $(if $(filter sample,$(SAMPLE_PRESET)),,--compressed png)
-NERF_STEPS ?= 800
+NERF_STEPS ?= 1600
 NERF_CONFIG ?= config/nerf_sample.json
 sample: $(STAMP)
 	rm -rf .cache/sample && $(VENV)/bin/icdc synth --preset $(SAMPLE_PRESET) --seed 0 --out .cache/sample $(SAMPLE_COMPRESSED)

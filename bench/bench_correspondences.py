@@ -135,15 +135,20 @@ def bench_throughput(sizes=((200, 100), (400, 200)), frames: int = 40) -> list[s
 AB_TABLE = [(2.0, 0.15), (1.0, 0.15), (4.0, 0.15), (2.0, 0.05), (2.0, 0.5), (2.0, float("inf")), (float("inf"), 0.15)]
 
 
-def sample_pairs(place: Path = Path("bags/P1"), first: int | None = None) -> list:
+def sample_pairs(place: Path = Path("bags/P1"), first: int | None = None, poses: dict | None = None) -> list:
     """(frame_i, frame_j) of the committed sample place by the streaming 6 m rule; true poses and depth.
-    ``first``: keep only the pairs between the first ``first`` frames of each trajectory (a street segment)."""
+    ``first``: keep only the pairs between the first ``first`` frames of each trajectory (a street segment).
+    ``poses`` ({frame identity: T_w_c}, e.g. a refined map's ``read_map_poses``): the rule runs on these poses
+    instead of the true ones and frames without one are left out, as the main job's player and generator do
+    (the frames keep their true poses, for scoring)."""
     from icdc_ros.correspondence.generate import bag_frames
     from icdc_ros.geometry.training_stream import StreamFrame, TrainingStream
 
-    frames = [f for b in sorted(place.iterdir()) for f in bag_frames(b, "ground_truth/pose", "ground_truth/depth")]
+    frames = [f for b in sorted(place.iterdir()) for f in bag_frames(b, "ground_truth/pose", "ground_truth/depth")
+              if poses is None or f.name in poses]
+    pose = (lambda f: f.T_w_c) if poses is None else (lambda f: poses[f.name])  # noqa: E731
     ts = TrainingStream()
-    pairs = [(a.payload, b.payload) for f in frames for a, b in ts.add(StreamFrame(f.name, f.traj, f.stamp_ns, f.T_w_c, f))]
+    pairs = [(a.payload, b.payload) for f in frames for a, b in ts.add(StreamFrame(f.name, f.traj, f.stamp_ns, pose(f), f))]
     pairs += [(a.payload, b.payload) for a, b in ts.flush()]
     if first is not None:
         rank = {f.name: k for b in {f.traj for f in frames} for k, f in enumerate(x for x in frames if x.traj == b)}

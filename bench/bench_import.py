@@ -24,7 +24,7 @@ import numpy as np
 
 from icdc_ros.data.importer import import_recording
 from icdc_ros.geometry.poses import make_pose, pose_to_tq
-from icdc_ros.utils import cpu_model, logger
+from icdc_ros.utils import cpu_model, display_paths, logger
 
 W, H = 800, 400
 
@@ -101,7 +101,7 @@ def main() -> int:
     table = "\n".join(f"| {name} | {t:.2f} | {fps:.1f} | {2 * n * W * H / 1e6 / t:.1f} |" for name, t, fps in rows)
     text = f"""# Import throughput (`bench/bench_import.py`)
 
-Command: `{' '.join(['.venv/bin/python', 'bench/bench_import.py'] + sys.argv[1:])}`
+Command: `{' '.join(['.venv/bin/python', 'bench/bench_import.py'] + display_paths(sys.argv[1:]))}`
 Machine: {cpu}, {len(__import__('os').sched_getaffinity(0))} cores, Python {platform.python_version()}, OpenCV {cv2.__version__}.
 Input: synthetic stereo recording, {n} frames × 2 cameras, {W}×{H} mono8 PNG ({png_mb:.0f} MB of PNG),
 GNSS anchors every 4th frame, VIO for every frame; bag written: {bag_mb:.0f} MB (zstd chunks).

@@ -55,7 +55,7 @@ from icdc_ros.localization.retrieval import GlobalRetrieval
 from icdc_ros.sfm.frames import load_trajectory
 from icdc_ros.sfm.refine import MapConfig
 from icdc_ros.sfm.report import pose_errors
-from icdc_ros.utils import cpu_model, logger
+from icdc_ros.utils import cpu_model, display_paths, logger
 
 HERE = Path(__file__).resolve().parent
 STAGES = ("retrieval", "extraction", "matching", "pnp", "total")
@@ -316,7 +316,7 @@ def main() -> None:
     ap.add_argument("--no-write", action="store_true", help="print the section, do not append it")
     args = ap.parse_args()
     args.workdir.mkdir(parents=True, exist_ok=True)
-    cmd = ".venv/bin/python bench/bench_localization.py " + " ".join(sys.argv[1:])
+    cmd = ".venv/bin/python bench/bench_localization.py " + " ".join(display_paths(sys.argv[1:]))
     load0, t0 = loadavg(), time.perf_counter()
     results = [bench_resolution(args, *map(int, r.split("x"))) for r in args.resolutions]
     commit_file = args.hloc / "COMMIT"

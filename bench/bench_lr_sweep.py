@@ -26,7 +26,7 @@ import torch
 from icdc_ros.features.r2d2 import load_r2d2
 from icdc_ros.features.train import TrainConfig, choose_precision, native_bf16, train
 from icdc_ros.features.weights import resolve_r2d2_weights
-from icdc_ros.utils import atomic_write_text, cpu_model, load_weights_only, logger, setup_logging
+from icdc_ros.utils import atomic_write_text, cpu_model, display_paths, load_weights_only, logger, setup_logging
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
         prec.append({"requested": requested, "used": choose_precision(requested, torch.device("cpu")),
                      "step_s": r["step_s"]})
     atomic_write_text(args.out / "sweep.json", json.dumps({"rows": rows, "precision": prec}, indent=1) + "\n")
-    command = "bench/bench_lr_sweep.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = "bench/bench_lr_sweep.py " + " ".join(display_paths(argv if argv is not None else sys.argv[1:]))
     write_results(rows, prec, args.results, command, args.data)
     return 0
 

@@ -3,7 +3,7 @@ on the committed sample bag P1_sunny, block_000 (200×100), its held-out frames 
 ≤ 20 / ≤ 40 m.
 
 Samplers: ``proposal`` (the default: a small proposal net bounds the field's weights), ``occupancy`` (the
-previous default: grid-pruned candidates, the field as its own proposal) and ``naive`` (DESIGN §9's
+previous default: grid-pruned candidates, the field as its own proposal) and ``naive`` (docs/design.md §7's
 configuration: one pass of 64 samples uniform in disparity, no grid); same field, rays, losses and
 budget. Each (sampler, minutes) pair is its own training run (the learning rate decays over the budget,
 so a shorter run is not a prefix of a longer one). "Time to the same error" compares the default's curve

@@ -27,7 +27,7 @@ from icdc_ros.data.fourseasons import read_calibration, read_ground_truth
 from icdc_ros.data.synth import generate
 from icdc_ros.data.synth.domains import PRESETS, PlaceSpec, TrajectorySpec
 from icdc_ros.nerf.stereo import seen_by_neighbours, sgbm_depth
-from icdc_ros.utils import atomic_write_text, cpu_model
+from icdc_ros.utils import atomic_write_text, cpu_model, display_paths
 
 DOMAINS = ("sunny", "snow", "dusk", "night")
 
@@ -124,7 +124,7 @@ def main() -> None:
             f"severity {args.severity:g}, seed {args.seed}; disparity floor 3 px.\n\n" + table(rows))
     print(text)
     if args.write:
-        cmd = "OMP_NUM_THREADS=1 .venv/bin/python " + " ".join(["bench/bench_stereo_quality.py"] + sys.argv[1:])
+        cmd = "OMP_NUM_THREADS=1 .venv/bin/python " + " ".join(["bench/bench_stereo_quality.py"] + display_paths(sys.argv[1:]))
         atomic_write_text(args.write, f"## SGBM depth per domain\n\n`{cmd}`  \nmachine: {cpu_model()}, date: "
                                       f"{datetime.date.today().isoformat()}\n\n{text}")
 

@@ -10,7 +10,7 @@
 
 Data: homography pairs (each image with itself; the augmentation's random homography is the
 supervision) of the real 4Seasons season frames and Sacre Coeur photos in ../shared/data, written to a
-temporary DESIGN §5 dataset (nothing copied into the repo); random textures when absent.
+temporary docs/design.md §5 dataset (nothing copied into the repo); random textures when absent.
 """
 from __future__ import annotations
 
@@ -28,7 +28,7 @@ import torch
 from icdc_ros.correspondence.dataset import write_frame, write_pair
 from icdc_ros.features.dataset import CorrespondenceDataset, identity_matches
 from icdc_ros.features.train import DEVICE_DEFAULTS, TrainConfig, Trainer, native_bf16
-from icdc_ros.utils import cpu_model
+from icdc_ros.utils import cpu_model, display_paths
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -83,7 +83,7 @@ def main() -> None:
     parts = args.parts.split(",")
     cpu = cpu_model()
     lines = ["# Extractor training on this CPU (issue 8)", "",
-             f"Command: `.venv/bin/python bench/bench_train.py {' '.join(sys.argv[1:])}`",
+             f"Command: `.venv/bin/python bench/bench_train.py {' '.join(display_paths(sys.argv[1:]))}`",
              f"Machine: {cpu}, {torch.get_num_threads()} threads, torch {torch.__version__}, native bf16: "
              f"{native_bf16(torch.device('cpu'))}. Shared with other engineers' jobs: timings are noisy.", ""]
     root = Path(tempfile.mkdtemp()) / "data"

@@ -5,7 +5,7 @@
   ros__parameters:
     trajectories: ["P1_dusk", "P1_snow", "P1_sunny"]   # topics <traj>/... (relative to the namespace)
     places: []                          # TRAJ=PLACE; unlisted trajectories read their latched domain topic
-    output_dir: "correspondences"       # dataset directory (DESIGN §5)
+    output_dir: "correspondences"       # dataset directory (docs/design.md §5)
     source_name: "nerf"                 # recorded with each pair (nerf | truth | depth)
     image_topic: "camera/image_raw"
     camera_info_topic: "camera/camera_info"

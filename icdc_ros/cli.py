@@ -1,4 +1,4 @@
-"""The ``icdc`` command line: one verb per pipeline stage (DESIGN §10).
+"""The ``icdc`` command line: one verb per pipeline stage (docs/design.md §8).
 
 Each verb lives in its stage's module, which exposes ``add_arguments(parser)`` and
 ``run(args) -> int``; this file only maps verb names to modules and imports them lazily, so
@@ -14,14 +14,14 @@ from typing import Sequence
 
 from icdc_ros.utils import InputError, logger, setup_logging
 
-# verb -> (module, one-line help). Keep in the order of DESIGN §10.
+# verb -> (module, one-line help). Keep in the order of docs/design.md §8.
 VERBS: dict[str, tuple[str, str]] = {
     "synth": ("icdc_ros.data.synth", "generate synthetic multi-place street scenes (4Seasons layout + bags)"),
     "import-4seasons": ("icdc_ros.data.importer", "import one 4Seasons recording into a rosbag2 MCAP bag"),
     "play": ("icdc_ros.nodes.bag_player", "replay bags as ROS 2 topics in-process (bag_player node)"),
     "refine-map": ("icdc_ros.sfm.refine", "refine the joint map of a place (and per-pair maps) from bags"),
     "train-nerf": ("icdc_ros.nerf.train", "train per-domain block NeRFs with sparse depth supervision"),
-    "render-depth": ("icdc_ros.nerf.render", "render z-depth from block NeRFs into DESIGN §5 depth files"),
+    "render-depth": ("icdc_ros.nerf.render", "render z-depth from block NeRFs into docs/design.md §5 depth files"),
     "eval-depth": ("icdc_ros.evaluation.nerf_depth", "depth-quality report of block NeRFs on held-out frames"),
     "correspondences": ("icdc_ros.correspondence.generate", "build a correspondence dataset from a depth source"),
     "extract": ("icdc_ros.features.extract", "extract local features into an hloc-layout features.h5"),

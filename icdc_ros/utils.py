@@ -1,4 +1,5 @@
-"""Small shared helpers: the one logger, atomic writes, output-directory policy, weights-only loading."""
+"""Small shared helpers: the one logger, atomic writes, output-directory policy, report paths, weights-only
+loading."""
 from __future__ import annotations
 
 import contextlib
@@ -67,7 +68,7 @@ class OutputKind:
     magic: bytes | None = None  # a file output: its leading bytes
 
 
-# kind (the verb that writes it) -> OutputKind; DESIGN §5 names the files
+# kind (the verb that writes it) -> OutputKind; docs/design.md §5 names the files
 OUTPUT_KINDS: dict[str, OutputKind] = {
     "import-4seasons": OutputKind("a bag directory", (("metadata.yaml", b"rosbag2_bagfile_information"),)),
     "synth": OutputKind("a synthetic data directory", (("bags/*/*/metadata.yaml", b"rosbag2_bagfile_information"),
@@ -262,6 +263,46 @@ def check_output_path(path: Path, overwrite: bool, kind: str | None = None) -> N
     if not overwrite:
         raise InputError(f"output {path} exists; pass --overwrite to replace it")
     check_replaceable(path, kind)
+
+
+def _relative_to_bases(p: Path, run_dir: Path | str | None) -> str | None:
+    """Absolute ``p`` relative to the working directory, else to ``run_dir``; None when under neither."""
+    p = Path(os.path.abspath(p))
+    for base in (Path.cwd(), run_dir):
+        if base is None:
+            continue
+        base = Path(os.path.abspath(base))
+        for cand, root in ((p, base), (p.resolve(), base.resolve())):
+            if cand.is_relative_to(root):
+                return str(cand.relative_to(root))
+    return None
+
+
+def display_path(path: Path | str, run_dir: Path | str | None = None) -> str:
+    """``path`` as a report shows it, never an absolute machine path: relative to the working directory when
+    inside it, else relative to ``run_dir`` when inside that, else the file name alone. A relative path is
+    returned as it is."""
+    p = Path(path)
+    if not p.is_absolute():
+        return str(p)
+    rel = _relative_to_bases(p, run_dir)
+    return rel if rel is not None else (p.name or str(p))
+
+
+def display_paths(obj, run_dir: Path | str | None = None):
+    """A JSON-able copy of ``obj`` whose absolute paths (``Path`` objects, and strings that name an existing
+    path or one under the working directory or ``run_dir``) are :func:`display_path`'s; other strings
+    (topic names such as ``/clock``, messages) stay as they are."""
+    if isinstance(obj, dict):
+        return {k: display_paths(v, run_dir) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [display_paths(v, run_dir) for v in obj]
+    if isinstance(obj, Path):
+        return display_path(obj, run_dir)
+    if isinstance(obj, str) and os.path.isabs(obj) and "\n" not in obj:
+        if os.path.exists(obj) or _relative_to_bases(Path(obj), run_dir) is not None:
+            return display_path(obj, run_dir)
+    return obj
 
 
 def median_ms(fn, repeat: int) -> float:

@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--nerf-minutes", type=float, default=0.5, help="per block, for blocks missing under --nerf")
     ap.add_argument("--nerf-config", default="", help="JSON NerfConfig overrides for blocks trained here")
     ap.add_argument("--online-config", default="", help="JSON OnlineConfig overrides, e.g. '{\"train_steps\": 100}'")
-    ap.add_argument("--max-keypoints", type=int, default=256, help="keypoints per image (the sample's calibrated k)")
+    ap.add_argument("--max-keypoints", type=int, default=512, help="keypoints per image (the sample's calibrated k)")
     ap.add_argument("--keypoint-rule", default="top-k", choices=("top-k", "thresholds"),
                     help="top-k: every network the same count (detection thresholds at 0); thresholds: each "
                          "network's own detection thresholds")

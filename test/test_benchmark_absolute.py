@@ -8,6 +8,7 @@ import pytest
 
 from icdc_ros.cli import main as icdc
 from icdc_ros.localization.localize import read_hloc_results
+from icdc_ros.sfm.frames import load_trajectory
 
 pytestmark = pytest.mark.timeout(120, method="thread")
 
@@ -20,7 +21,9 @@ def test_absolute_benchmark_tables(repo_root, tmp_path):
     res = json.loads((out / "results.json").read_text())
     ours, hloc = res["failed_not_localized"], res["hloc_way"]
     assert {r["reference"] for r in ours["trajectory_pairs"]} == {"P1_sunny", "P1_snow"}
-    assert len(ours["trajectory_pairs"]) == 4 and all(r["queries"] == 13 for r in ours["trajectory_pairs"])
+    # queries: the frames left out of the map (every 2nd), every 2nd of them
+    n = len(load_trajectory(bags[0], images=False))
+    assert len(ours["trajectory_pairs"]) == 4 and all(r["queries"] == len(range(1, n, 2)[::2]) for r in ours["trajectory_pairs"])
     intra = ours["table4"]["intra"]
     assert intra["0.5m_5deg"] >= 80.0 and intra["0.25m_2deg"] <= intra["0.5m_5deg"] <= intra["5m_10deg"]
     for kind in ("intra", "cross"):  # the hloc way never counts fewer

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from icdc_ros.cli import main as icdc
+from icdc_ros.sfm.frames import load_trajectory
 from icdc_ros.correspondence.generate import CorrespondenceGenerator
 from icdc_ros.features.dataset import CorrespondenceDataset
 
@@ -77,7 +78,8 @@ def test_node_equals_offline_twin(ros, tmp_path, kind):
         Parameter("pose_topic", value="ground_truth/pose"), Parameter("source_name", value=kind),
         Parameter("edge_ratio", value=1.2),
         Parameter("ref_spacing_m", value=float(SPACING)), Parameter("flush_idle_s", value=0.5),
-        Parameter("diagnostics_period_s", value=0.2), Parameter("qos_profile", value="reliable")])  # every frame
+        Parameter("diagnostics_period_s", value=0.2), Parameter("qos_profile", value="reliable"),  # every frame
+        Parameter("image_transport", value="compressed")])  # the committed bags' png camera images
     got: dict[str, list] = {"cloud": [], "pairs": []}
     probe = Node("probe")
     probe.create_subscription(PointCloud2, "/correspondences", got["cloud"].append, reliable_qos(100))
@@ -93,7 +95,7 @@ def test_node_equals_offline_twin(ros, tmp_path, kind):
     play(ex, player)
     assert spin_until(ex, lambda: node.flushed and len(got["pairs"]) == node.published, 30.0)
     ex.shutdown()
-    assert node.frames_in == 100 and not node.errors
+    assert node.frames_in == sum(len(load_trajectory(b, images=False)) for b in BAGS) and not node.errors
     ours, theirs = read(tmp_path / "node"), read(twin)
     assert len(ours) > 20 and sorted(ours) == sorted(theirs)
     for k in ours:

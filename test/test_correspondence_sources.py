@@ -14,6 +14,7 @@ import pytest
 from icdc_ros.cli import main as icdc
 from icdc_ros.correspondence import dense_correspondences
 from icdc_ros.correspondence.generate import bag_frames
+from icdc_ros.data.synth.domains import PRESETS
 from icdc_ros.evaluation.correspondence_quality import score_matches, true_targets
 from icdc_ros.correspondence.sources import (DenseDepthSource, FileDepth, HomographySource, NerfDepth,
                                              SparseMapSource, make_source, truth_depth)
@@ -23,6 +24,9 @@ from icdc_ros.utils import InputError
 
 REPO = Path(__file__).resolve().parents[1]
 BAG = REPO / "bags" / "P1" / "P1_dusk"
+# the committed sample's truth depth keeps few mantissa bits: the strict oracle's 5 cm visibility tolerance grows
+# to the rounding of I's and J's depth (each up to 2^-(bits+1) relative)
+TRUTH_REL = 2.0 ** -PRESETS["sample_next"].depth_bits
 
 
 @pytest.fixture(scope="module")
@@ -49,9 +53,9 @@ def test_depth_dir_equals_truth_and_rescales(frames, tmp_path):
     half = DenseDepthSource("depth", FileDepth(write_depth_dir(tmp_path / "half", frames, 2)))
     r = half.correspond(frames[0], frames[2])  # depth at half scale, matches in image pixels
     gt = true_targets(frames[0].depth, frames[2].depth, frames[0].camera.K, frames[2].camera.K,
-                      frames[0].T_w_c, frames[2].T_w_c)
+                      frames[0].T_w_c, frames[2].T_w_c, TRUTH_REL)
     s = score_matches(r.matches, gt)
-    assert r.matches[:, :2].max() > 150 and s["within_2px"] > 0.9
+    assert r.matches[:, :2].max() > 0.75 * frames[0].camera.width and s["within_2px"] > 0.9
     missing = DenseDepthSource("depth", FileDepth(tmp_path / "full"))
     frames_b = type(frames[0])(**{**vars(frames[0]), "name": "P1_dusk/cam0/1"})
     assert missing.correspond(frames_b, frames[1]).reason.startswith("no depth")
@@ -71,7 +75,8 @@ def test_nerf_source_through_the_renderer_contract(frames):
 
     src = DenseDepthSource("nerf", NerfDepth(Path("/nowhere"), loader=lambda d, traj: Fake(traj)))
     r = src.correspond(frames[0], frames[2])
-    assert len(r.matches) > 1000 and calls == [("P1_dusk", 200), ("P1_dusk", 200)]
+    W = frames[0].camera.width
+    assert len(r.matches) > 1000 and calls == [("P1_dusk", W), ("P1_dusk", W)]
     assert np.abs(r.depth_err_m).max() <= 0.15
 
 
@@ -113,7 +118,7 @@ def test_sparse_map_source_both_observed(frames, tmp_path):
     assert 20 < len(r.matches) <= info["points"]
     assert np.abs(r.loop_err_px).max() < 1e-3  # projections = observed keypoints (exact synthetic map)
     gt = true_targets(frames[0].depth, frames[2].depth, frames[0].camera.K, frames[2].camera.K,
-                      frames[0].T_w_c, frames[2].T_w_c)
+                      frames[0].T_w_c, frames[2].T_w_c, TRUTH_REL)
     # the rest lie where the strict oracle (0.5 px / 5 cm) has no target: depth edges
     assert score_matches(r.matches, gt)["within_1px"] > 0.85
     other = type(frames[0])(**{**vars(frames[0]), "name": "P1_dusk/cam0/1"})
@@ -122,7 +127,8 @@ def test_sparse_map_source_both_observed(frames, tmp_path):
 
 def test_homography_source_and_make_source(frames):
     r = HomographySource().correspond(frames[0], frames[0])
-    assert r.matches.shape == (200 * 100, 4) and (r.matches[:, :2] == r.matches[:, 2:]).all()
+    cam = frames[0].camera
+    assert r.matches.shape == (cam.width * cam.height, 4) and (r.matches[:, :2] == r.matches[:, 2:]).all()
     for bad in ("nerf", "depth:", "sparse", "sparse-both", "truth:x", "warpc"):
         with pytest.raises(InputError, match="--source"):
             make_source(bad)
@@ -153,7 +159,7 @@ def test_twin_builds_a_dataset_for_every_source(frames, tmp_path, monkeypatch):
         assert len(ds) == rep["pairs"]
         if rep["pairs"]:
             s = ds.load(0)
-            assert s.source == spec.split(":")[0] and s.image_i.shape == (100, 200)
+            assert s.source == spec.split(":")[0] and s.image_i.shape == (frames[0].camera.height, frames[0].camera.width)
     assert counts["truth"]["pairs"] > 10 and counts["depth"]["pairs"] == counts["truth"]["pairs"]
     assert counts["sparse"]["pairs"] >= counts["sparse-both"]["pairs"] > 0
     assert counts["homography"]["pairs"] == counts["truth"]["stream"]["references"]

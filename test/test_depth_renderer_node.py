@@ -63,7 +63,8 @@ def test_node_publishes_depth_equal_to_offline_twin(nerf_dir):
     try:
         renderer = DepthRendererNode(parameter_overrides=[
             Parameter("nerf_dir", value=str(nerf_dir)), Parameter("render_scale", value=scale),
-            Parameter("queue_size", value=50), Parameter("qos_profile", value="reliable")])  # every frame
+            Parameter("queue_size", value=50), Parameter("qos_profile", value="reliable"),  # every frame
+            Parameter("image_transport", value="compressed")])  # the committed bag's png camera images
         rec = Recorder(traj)
         player = BagPlayerNode(parameter_overrides=[
             Parameter("bags", value=[str(BAG)]), Parameter("rate", value=0.0), Parameter("qos_depth", value=50),
@@ -72,7 +73,8 @@ def test_node_publishes_depth_equal_to_offline_twin(nerf_dir):
         ex = make_executor("single")
         for n in (renderer, rec, player):
             ex.add_node(n)
-        assert spin_until(ex, lambda: len(rec.depth) >= 50, timeout_s=150)
+        n_frames = len(load_trajectory(BAG, images=False))
+        assert spin_until(ex, lambda: len(rec.depth) >= n_frames, timeout_s=150)
         ex.shutdown()
         for n in (renderer, rec, player):
             n.destroy_node()

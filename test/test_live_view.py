@@ -14,6 +14,7 @@ from mcap.reader import make_reader
 from icdc_ros.data import bagio
 from icdc_ros.geometry.camera import PinholeCamera
 from icdc_ros.geometry.poses import pose_from_tq, pose_to_tq
+from icdc_ros.sfm.frames import load_trajectory
 from icdc_ros.utils import InputError
 from icdc_ros.view import LiveView, ViewConfig
 from icdc_ros.view.client import FoxgloveClient, ProtoSchema
@@ -229,14 +230,15 @@ def test_bag_replay_routes_every_stream_to_its_channel(tmp_path):
     bag = REPO / "bags" / "P1" / "P1_sunny"
     record = tmp_path / "replay.mcap"
     counts: dict[str, int] = {}
+    n_frames = len(load_trajectory(bag, images=False))
     with LiveView(port=None, record=record) as view:
         feed = Feeder(view)
-        for m in bagio.iter_bag(bag):
+        for m in bagio.iter_bag(bag):  # png camera images decoded to sensor_msgs/Image (the default)
             if feed.route(m.topic, m.decode(), m.stamp_ns):
                 counts[m.topic] = counts.get(m.topic, 0) + 1
         assert view.stats()["failed"] == {}
-    assert counts["/P1_sunny/camera/image_raw"] == 50 and counts["/P1_sunny/ground_truth/pose"] == 50
-    assert len(feed.images) == 50
+    assert counts["/P1_sunny/camera/image_raw"] == n_frames and counts["/P1_sunny/ground_truth/pose"] == n_frames
+    assert len(feed.images) == n_frames
     with open(record, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
@@ -244,7 +246,7 @@ def test_bag_replay_routes_every_stream_to_its_channel(tmp_path):
         first_stamp = next(msg.log_time for _, _, msg in reader.iter_messages(topics=["/P1_sunny/camera/image_raw"]))
     for topic in ("/P1_sunny/camera/image_raw", "/P1_sunny/camera/camera_info", "/P1_sunny/camera/pose",
                   "/P1_sunny/ground_truth/pose", "/tf"):
-        assert n[topic] == 50, topic
+        assert n[topic] == n_frames, topic
     assert first_stamp == min(m.stamp_ns for m in bagio.iter_bag(bag, ["/P1_sunny/camera/image_raw"]))
     with LiveView(port=None, record=tmp_path / "x.mcap") as other:
         assert Feeder(other).route("/P1_sunny/domain", None) is False   # a topic the view does not show
@@ -367,7 +369,7 @@ def test_icdc_play_record_holds_the_replayed_streams(tmp_path):
     bag = REPO / "bags" / "P1" / "P1_sunny"
     out = tmp_path / "play.mcap"
     assert main(["play", str(bag), "--rate", "0", "--topics", "camera/image_raw", "camera/pose",
-                 "--wait-for-subscribers", "2", "--executor", "single", "--record", str(out)]) == 0
+                 "--wait-for-subscribers", "2", "--executor", "single", "--decompress", "--record", str(out)]) == 0
     with open(out, "rb") as f:
         counts: dict[str, int] = {}
         for _, ch, _ in make_reader(f).iter_messages():

@@ -33,6 +33,7 @@ from icdc_ros.ros.qos import latched_qos, reliable_qos  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 BAG = REPO / "bags" / "P1" / "P1_sunny"
 TRAJ = "P1_sunny"
+N_FRAMES = len(load_trajectory(BAG, images=False))  # frames of the committed trajectory
 pytestmark = pytest.mark.timeout(150, method="thread")
 
 
@@ -46,8 +47,9 @@ def sift_map(tmp_path_factory) -> Path:
 
 
 def make_node(**params) -> LocalizerNode:
-    """The node under test, subscribing reliably (every frame, as the twin; the default is best effort)."""
-    return LocalizerNode(parameter_overrides=[Parameter(k, value=v) for k, v in {"qos_profile": "reliable", **params}.items()])
+    """The node under test, subscribing reliably (every frame, as the twin; the default is best effort), to the
+    committed bag's png camera images (sensor_msgs/CompressedImage)."""
+    return LocalizerNode(parameter_overrides=[Parameter(k, value=v) for k, v in {"qos_profile": "reliable", "image_transport": "compressed", **params}.items()])
 
 
 def run_node(node, extra_nodes=(), topics=("camera/image_raw", "camera/camera_info"), timeout=60.0, on_frame=None):
@@ -62,7 +64,7 @@ def run_node(node, extra_nodes=(), topics=("camera/image_raw", "camera/camera_in
     for n in (node, probe, player, *extra_nodes):
         ex.add_node(n)
     play(ex, player)
-    assert spin_until(ex, lambda: len(node.results) + (0 if node.loc else 1) * 50 >= 50 and not node.busy, timeout)
+    assert spin_until(ex, lambda: len(node.results) + (0 if node.loc else 1) * N_FRAMES >= N_FRAMES and not node.busy, timeout)
     ex.shutdown()
     probe.destroy_node(), player.destroy_node()
     return got
@@ -74,7 +76,7 @@ def test_node_equals_twin_and_localizes_held_out_frames(ros, sift_map, tmp_path)
                  "--k", "5", "--out", str(twin)]) == 0
     node = make_node(map_dir=str(sift_map), trajectory=TRAJ, max_keypoints=1024, k=5)
     got = run_node(node)
-    assert not node.errors and len(node.results) == 50
+    assert not node.errors and len(node.results) == N_FRAMES
     theirs = read_poses_txt(twin / "poses.txt")
     ours = {n: r.T_w_c for n, r, _ in node.results if r.ok}
     assert sorted(ours) == sorted(theirs) and len(got["pose"]) == len(ours)
@@ -125,7 +127,7 @@ def test_checkpoint_swap_never_mixes_networks(ros, r2d2_weights, tmp_path):
     from icdc_ros.localization.reference_map import network_id
 
     a, b = _r2d2_checkpoints(tmp_path, r2d2_weights)
-    opts = '{"min_size": 200}'  # one pyramid level at 200×100: fast on 2 cores
+    opts = '{"min_size": 200, "max_scale": 0.5}'  # one pyramid level at half size (200×100): fast on 2 cores
     t = load_trajectory(BAG)
     mt = t.subset(np.arange(0, 26, 4))  # 7 map images along the first half
     ex_a = make_extractor("r2d2", a, 256, opts)
@@ -150,7 +152,7 @@ def test_checkpoint_swap_never_mixes_networks(ros, r2d2_weights, tmp_path):
     trainer.create_timer(0.02, announce)
     run_node(node, [trainer], timeout=120.0)
     nets = [n for _, _, n in node.results]
-    assert len(node.results) == 50 and nets[0] == network_id("r2d2", a) and nets[-1] == network_id("r2d2", b)
+    assert len(node.results) == N_FRAMES and nets[0] == network_id("r2d2", a) and nets[-1] == network_id("r2d2", b)
     assert nets == sorted(nets, key=lambda n: n != nets[0])  # one switch, never back
     assert [c["ok"] for c in node.checkpoints] == [False, True] and "keeping" in node.checkpoints[0]["message"]
     # after the swap the map's descriptors are B's own at the map keypoints: map and query from one network

@@ -37,7 +37,8 @@ def test_main_job_runs_the_pipeline(synth_split_dir, r2d2_weights, tmp_path, rep
     rep = json.loads((run / "report.json").read_text())
     assert rep["train_places"] == ["P1"] and rep["test_place"] == "P2"
     on = rep["online"]["summary"]
-    assert on["checkpoint"] and os.path.isfile(on["checkpoint"])
+    assert on["checkpoint"] and (run / on["checkpoint"]).is_file()  # relative to the run: no machine path
+    assert str(tmp_path) not in (run / "report.json").read_text()
     for m in ("r2d2_default", "r2d2_icdc"):
         r = rep["methods"][m]
         res = json.loads((run / "bench" / m / "seed0" / "relative" / "results.json").read_text())

@@ -21,6 +21,7 @@ from icdc_ros.nerf.config import NerfConfig
 from icdc_ros.nerf.field import HashGrid
 from icdc_ros.nerf.normalize import fit_transform, share_inside_box
 from icdc_ros.nerf.sampler import OccupancyGrid, composite
+from icdc_ros.sfm.frames import load_trajectory
 from icdc_ros.utils import InputError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -204,12 +205,12 @@ def test_train_block_manifest_and_weights(trained):
     assert m["status"] == "trained", m.get("reason")
     assert m["held_out"] and not set(m["held_out"]) & set(m["frames"])
     assert 0.5 < m["share_inside_box"]["x16"] <= 1.0
-    assert TINY.stereo_points_per_frame > 0 and "stereo_points" not in m   # stereo on, but the sample is mono
+    assert TINY.stereo_points_per_frame > 0 and m["stereo_points"] > 0   # the sample is stereo: SGBM depth rays
     w = torch.load(root / "nerf" / "P1_sunny" / "block_000.pt", weights_only=True)
     assert w["field"]["grid.table"].dtype == torch.float16
     assert not (root / "nerf" / "P1_sunny" / "block_000.ckpt.pt").exists()
     part = mf.read_partition(root / "nerf", "P1_sunny")
-    assert len(part["blocks"]) == 2 and len(part["designated"]) == 50
+    assert len(part["blocks"]) == 2 and len(part["designated"]) == 2 * len(load_trajectory(BAG, images=False))  # cam0 + cam1
 
 
 def test_render_depth_contract_and_outside_pose(trained):
@@ -262,9 +263,11 @@ def test_render_and_eval_cli(trained, tmp_path):
     out = tmp_path / "depth"
     assert render.run(Namespace(nerf=root / "nerf", bag=BAG, out=out, frames="held-out", scale=0.5, overwrite=False, poses=None)) == 0
     files = sorted((out / "P1_sunny" / "cam0").glob("*.npy"))
-    assert len(files) == 10
+    tr = load_trajectory(BAG, images=False)
+    assert len(files) == len(range(4, len(tr), 5))                   # every 5th frame held out
     K = json.loads((out / "P1_sunny" / "cam0" / "intrinsics.json").read_text())
-    assert (K["width"], K["height"]) == (100, 50) and np.load(files[0]).dtype == np.float32
+    assert (K["width"], K["height"]) == (tr.camera.width // 2, tr.camera.height // 2)
+    assert np.load(files[0]).dtype == np.float32
     with pytest.raises(InputError, match="exists"):
         render.run(Namespace(nerf=root / "nerf", bag=BAG, out=out, frames="held-out", scale=0.5, overwrite=False, poses=None))
     rep = evaluate.evaluate(root / "nerf", BAG, tmp_path / "eval", max_frames=3)

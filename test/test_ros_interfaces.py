@@ -22,6 +22,7 @@ from icdc_ros.data.compressed import encode_image  # noqa: E402
 
 from icdc_ros.geometry.camera import PinholeCamera  # noqa: E402
 from icdc_ros.nodes import bag_player, correspondence_generator, depth_renderer, extractor_trainer, localizer  # noqa: E402
+from icdc_ros.sfm.frames import load_trajectory  # noqa: E402
 from icdc_ros.ros import convert  # noqa: E402
 from icdc_ros.ros.node_base import declare_parameters, make_executor, spin_until  # noqa: E402
 
@@ -232,7 +233,8 @@ def test_namespaced_player_publishes_under_the_namespace(ros):
     player = bag_player.BagPlayerNode(
         cli_args=["--ros-args", "-r", "__ns:=/robot"],
         parameter_overrides=[Parameter("bags", value=[str(BAG)]), Parameter("rate", value=0.0),
-                             Parameter("topics", value=["camera/image_raw"]), Parameter("wait_for_subscribers", value=1)])
+                             Parameter("topics", value=["camera/image_raw"]), Parameter("wait_for_subscribers", value=1),
+                             Parameter("decompress", value=True)])  # the bag's png images replayed as raw Image
     _, pubs = topics_of(player)
     assert {"/robot/P1_sunny/camera/image_raw", "/clock", "/diagnostics"} <= pubs
     assert list(player._pubs) == ["/P1_sunny/camera/image_raw"]  # the bag's own name is unchanged
@@ -242,7 +244,7 @@ def test_namespaced_player_publishes_under_the_namespace(ros):
     ex = make_executor("single")
     ex.add_node(player), ex.add_node(probe)
     assert spin_until(ex, lambda: player.done.done() and len(got) == player.sent, 30.0)
-    assert player.sent == 50 and convert.header_stamp_ns(got[0].header) > 0
+    assert player.sent == len(load_trajectory(BAG, images=False)) and convert.header_stamp_ns(got[0].header) > 0
     ex.shutdown()
     player.destroy_node(), probe.destroy_node()
 

@@ -37,7 +37,7 @@ from icdc_ros.localization.reference_map import build_reference_map, network_id
 from icdc_ros.localization.retrieval import GlobalRetrieval, retrieval_recall
 from icdc_ros.sfm.refine import MapConfig
 from icdc_ros.sfm.report import pose_errors
-from icdc_ros.utils import InputError, atomic_path, atomic_write_text, check_output_path, logger
+from icdc_ros.utils import InputError, atomic_path, atomic_write_text, check_output_path, display_paths, logger
 
 
 def main(bags: list[Path], poses: str, out: Path, extractor: str = DEFAULT_EXTRACTOR, weights: str | None = None,
@@ -126,7 +126,7 @@ def main(bags: list[Path], poses: str, out: Path, extractor: str = DEFAULT_EXTRA
                "skipped_bags": skipped, "queries": per_query}
     with atomic_path(out, "benchmark") as tmp:
         tmp.mkdir()
-        atomic_write_text(tmp / "results.json", json.dumps(results, indent=1, default=float) + "\n")
+        atomic_write_text(tmp / "results.json", json.dumps(display_paths(results, out), indent=1, default=float) + "\n")
         atomic_write_text(tmp / "tables.md", absolute_tables_markdown(agg, method, " (failed = not localized)") + "\n"
                           + absolute_tables_markdown(agg_hloc, method, " (hloc way: failed = top-1 retrieved pose)"))
         for ref, d in maps.items():

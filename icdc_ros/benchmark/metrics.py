@@ -1,4 +1,4 @@
-"""Metrics and aggregation of the benchmarks (DESIGN §6).
+"""Metrics and aggregation of the benchmarks (docs/design.md §6).
 
 Relative pose: the error of one image pair is max(rotation, translation-direction angle) in degrees,
 a failed estimate counts as ``FAILED_DEG`` = 180°. Per trajectory pair (reference R, query Q) the
@@ -118,7 +118,7 @@ def aggregate_absolute(errors: Mapping[tuple[str, str], tuple[Sequence[float], S
     """``errors[(ref, query)] = (position errors m, rotation errors deg)`` per query (inf = failed).
     Per trajectory pair the percentages; Table IV = mean over trajectory pairs (intra, cross); Table V
     cell (reference R) = mean over query trajectories Q ≠ R (cross) and the R = Q pair (intra); ALL =
-    mean over reference trajectories — the relative benchmark's aggregation (DESIGN §6)."""
+    mean over reference trajectories — the relative benchmark's aggregation (docs/design.md §6)."""
     keys = [_key(t) for t in thresholds]
     rows = [{"reference": ref, "query": q, "intra": ref == q, "queries": len(p), **localized_within(p, r, thresholds)}
             for (ref, q), (p, r) in sorted(errors.items()) if len(p)]

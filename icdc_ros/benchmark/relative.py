@@ -7,7 +7,7 @@ of ``geometry.pairs.benchmark_pairs`` (reference frames every 10 m, query frames
 8 m and 45°). Each pair: extract (``--extractor``), mutual-NN match, robust essential matrix
 (``--estimator``, poselib by default, chosen by bench/bench_estimators.py), error = max(rotation,
 translation-direction angle) against the poses of ``--poses`` (a map's poses.txt, or the bags'
-``ground_truth/pose`` with ``truth``); a failed estimate counts as 180°. Aggregation: DESIGN §6
+``ground_truth/pose`` with ``truth``); a failed estimate counts as 180°. Aggregation: docs/design.md §6
 (``benchmark.metrics``). Writes RUN_DIR/results.json, tables.md, cdf.png.
 """
 from __future__ import annotations
@@ -31,7 +31,7 @@ from icdc_ros.geometry.pairs import benchmark_pairs
 from icdc_ros.geometry.poses import relative_pose, rotation_error_deg, translation_direction_error_deg
 from icdc_ros.sfm.frames import Trajectory, load_trajectory
 from icdc_ros.sfm.two_view import ESTIMATORS, estimate_relative_pose
-from icdc_ros.utils import InputError, atomic_path, atomic_write_text, check_output_path, logger
+from icdc_ros.utils import InputError, atomic_path, atomic_write_text, check_output_path, display_paths, logger
 
 
 def _with_poses(t: Trajectory, poses: dict[str, np.ndarray] | None) -> Trajectory | None:
@@ -147,7 +147,7 @@ def main(bags: list[Path], poses: str, out: Path, extractor: str = DEFAULT_EXTRA
                **agg, "empty_trajectory_pairs": empty, "skipped_bags": skipped, "pairs": per_pair}
     with atomic_path(out, "benchmark") as tmp:
         tmp.mkdir()
-        atomic_write_text(tmp / "results.json", json.dumps(results, indent=1) + "\n")
+        atomic_write_text(tmp / "results.json", json.dumps(display_paths(results, out), indent=1) + "\n")
         atomic_write_text(tmp / "tables.md", tables_markdown(agg, method))
         plot_error_cdf(errors, tmp / "cdf.png")
     logger.info("relative benchmark: %d pairs; intra median %.2f°, cross median %.2f°", len(per_pair),

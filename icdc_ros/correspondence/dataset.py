@@ -1,4 +1,4 @@
-"""Writing correspondence datasets (DESIGN §5); training reads them with ``icdc_ros.features.dataset``.
+"""Writing correspondence datasets (docs/design.md §5); training reads them with ``icdc_ros.features.dataset``.
 
 Layout of ``DATA_DIR``:
 
@@ -6,7 +6,7 @@ Layout of ``DATA_DIR``:
   ``T_w_c`` (4×4 float64), written once per frame identity.
 * ``pairs/<pair_id>.npz``: ``frame_i``, ``frame_j`` (frame identities), ``intra`` (same domain),
   ``source`` (``nerf`` | ``depth`` | ``sparse`` | ``sparse-both`` | ``truth`` | ``homography``), ``matches``
-  N×4 float32 ``x_i y_i x_j y_j`` (DESIGN §3 pixels), ``loop_err_px`` and ``depth_err_m`` (N float32).
+  N×4 float32 ``x_i y_i x_j y_j`` (docs/design.md §3 pixels), ``loop_err_px`` and ``depth_err_m`` (N float32).
 * ``manifest.jsonl``: one JSON line per pair (``pair_id``, ``path``, ``frame_i``, ``frame_j``,
   ``intra``, ``source``, ``count``), appended (and flushed) only after the pair file was renamed into
   place, so a reader never sees a line whose file is half written.

@@ -10,7 +10,7 @@ lifted with it and brought back into I as p″. Two tests keep p ↔ p′:
 where z_J(X_p) is the z of I's 3-D point in J's camera. The loop test alone (glue-factory's) passes
 occluded points whose depth happens to reproject nearby; the metric test rejects them.
 
-Conventions (DESIGN §3): pixels (x = column, y = row) with centres at integer coordinates; depth is
+Conventions (docs/design.md §3): pixels (x = column, y = row) with centres at integer coordinates; depth is
 z-depth in metres, NaN invalid; poses T_w_c camera-to-world. Works on numpy arrays or torch tensors
 (CPU or CUDA); everything is vectorised over pixels.
 

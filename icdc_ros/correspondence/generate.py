@@ -7,7 +7,7 @@ offline twin ``icdc correspondences``.
 :class:`CorrespondenceGenerator` takes frames in stamp order (per trajectory), selects training pairs
 with the streaming rule (:mod:`icdc_ros.geometry.training_stream`, one stream per place: trajectories
 of different places live in different world frames), computes each pair's matches with the source
-and writes the pair to the dataset (DESIGN §5: frames once, pair file atomically, manifest line
+and writes the pair to the dataset (docs/design.md §5: frames once, pair file atomically, manifest line
 last). The homography source pairs each reference keyframe with itself. The twin reads frames from
 bags with the same synchroniser the node uses (exact stamps of image + camera_info + pose [+ depth]),
 feeds them bag after bag, and writes ``DATA_DIR/report.json`` (intra / cross counts, drops by reason).
@@ -155,7 +155,7 @@ def bag_frames(bag: Path, pose_topic: str = "camera/pose", depth_topic: str | No
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bags", nargs="+", required=True, help="bag directories (or folders of bags), fed in order")
     parser.add_argument("--source", required=True, help=" | ".join(SOURCES))
-    parser.add_argument("--out", type=Path, required=True, help="dataset directory DATA_DIR (DESIGN §5)")
+    parser.add_argument("--out", type=Path, required=True, help="dataset directory DATA_DIR (docs/design.md §5)")
     parser.add_argument("--alpha-px", type=float, default=ALPHA_PX, help="loop-consistency threshold (px)")
     parser.add_argument("--beta-m", type=float, default=BETA_M, help="depth-consistency threshold (m)")
     parser.add_argument("--edge-ratio", type=float, default=0.0,

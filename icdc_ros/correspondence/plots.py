@@ -19,8 +19,10 @@ def warp_j_into_i(image_j: np.ndarray, aflow: np.ndarray) -> np.ndarray:
 
 
 def plot_pair(path: Path, image_i: np.ndarray, image_j: np.ndarray, matches: np.ndarray, loop_err_px: np.ndarray,
-              aflow: np.ndarray, title: str = "", max_lines: int = 60, alpha_px: float = 2.0) -> Path:
-    """PNG: row 1 both images with correspondences coloured by loop error (px); row 2 I and J warped into I."""
+              aflow: np.ndarray, title: str = "", max_lines: int = 60, alpha_px: float = 2.0,
+              err_label: str = "loop error (px)") -> Path:
+    """PNG: row 1 both images with correspondences coloured by loop error (px; or any per-match error in
+    ``loop_err_px``, named by ``err_label``, colour scale 0 to ``alpha_px``); row 2 I and J warped into I."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -39,7 +41,7 @@ def plot_pair(path: Path, image_i: np.ndarray, image_j: np.ndarray, matches: np.
     rng = np.random.default_rng(0)
     for m in matches[rng.choice(len(matches), min(max_lines, len(matches)), replace=False)] if len(matches) else []:
         ax[0].plot([m[0], m[2] + W], [m[1], m[3]], lw=0.5, color="w", alpha=0.7)
-    fig.colorbar(sc, ax=ax[0], label="loop error (px)", shrink=0.8)
+    fig.colorbar(sc, ax=ax[0], label=err_label, shrink=0.8)
     ax[0].set_title(f"{title}  {len(matches)} correspondences (I | J)")
     ax[1].imshow(np.concatenate([Ii, gray(warp_j_into_i(image_j, aflow))], 1))
     ax[1].set_title("I | J warped into I through the correspondences (black: none)")

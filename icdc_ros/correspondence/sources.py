@@ -7,7 +7,7 @@ A source turns a pair of frames into matches (:meth:`PairSource.correspond` → 
   invalid, PinholeCamera of that depth)``) and runs the loop + depth tests
   (:func:`~icdc_ros.correspondence.dense.dense_correspondences`):
   ``truth`` (the bag's ``ground_truth/depth``: the synthetic oracle; also the node's ``camera/depth``),
-  ``depth:DIR`` (DESIGN §5 files ``DIR/<traj>/<cam>/<stamp_ns>.npy`` + ``intrinsics.json``, rendered
+  ``depth:DIR`` (docs/design.md §5 files ``DIR/<traj>/<cam>/<stamp_ns>.npy`` + ``intrinsics.json``, rendered
   elsewhere), ``nerf:NERF_DIR`` (``icdc_ros.nerf.render.load_renderer(nerf_dir, traj).render_depth``);
 * :class:`SparseMapSource` (``sparse:MAP_DIR``): the paper's sparse-SfM baseline — the keypoints of I
   that ``MAP_DIR/joint/`` (COLMAP model, images named by frame identity) triangulated, with their map
@@ -18,7 +18,7 @@ A source turns a pair of frames into matches (:meth:`PairSource.correspond` → 
   identity matches; the trainer warps one copy by a random homography and augments both
   (``icdc_ros.features.augment``).
 
-Matches are in the pixels of the frames' images (DESIGN §3), and α counts those full-resolution pixels: a
+Matches are in the pixels of the frames' images (docs/design.md §3), and α counts those full-resolution pixels: a
 depth rendered at another scale is upsampled to the image's resolution before the loop and depth tests
 (:func:`upsample_depth`; ``docs/correspondences.md`` says why this rule and not α scaled by the render scale).
 
@@ -126,7 +126,7 @@ def _camera_json(path: Path) -> PinholeCamera:
 
 
 class FileDepth:
-    """``depth:DIR`` — DESIGN §5 ``DIR/<traj>/<cam>/<stamp_ns>.npy`` (z-depth m, NaN invalid) + ``intrinsics.json``."""
+    """``depth:DIR`` — docs/design.md §5 ``DIR/<traj>/<cam>/<stamp_ns>.npy`` (z-depth m, NaN invalid) + ``intrinsics.json``."""
 
     def __init__(self, root: Path):
         self.root = Path(root)
@@ -269,7 +269,7 @@ class SparseMapSource:
         except Exception as exc:  # pycolmap raises RuntimeError / ValueError on broken models
             raise InputError(f"sparse source: cannot read the COLMAP model {path}: {exc}") from exc
         xyz = {pid: np.asarray(p.xyz, np.float64) for pid, p in rec.points3D.items()}
-        # per image: (point ids, N×2 keypoints in DESIGN §3 pixels, N×3 world points)
+        # per image: (point ids, N×2 keypoints in docs/design.md §3 pixels, N×3 world points)
         self.obs: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         for img in rec.images.values():
             pts = [(p.point3D_id, p.xy) for p in img.points2D if p.has_point3D()]

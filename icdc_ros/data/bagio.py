@@ -1,4 +1,4 @@
-"""rosbag2 MCAP bags: topic layout (DESIGN §4), message builders/decoders, writer and reader.
+"""rosbag2 MCAP bags: topic layout (docs/design.md §4), message builders/decoders, writer and reader.
 
 Pure rosbags (no rclpy): bags written here open in ``ros2 bag``, Foxglove, rosbags and the mcap
 library. Message objects are rosbags typestore classes (ROS 2 Kilted definitions); their CDR bytes
@@ -55,7 +55,7 @@ def _qos(latched: bool) -> Qos:
                inf, inf, QosLiveliness.AUTOMATIC, inf if not latched else zero, False)
 
 
-# --- topic names (full names inside bags; DESIGN §4) -------------------------------------------
+# --- topic names (full names inside bags; docs/design.md §4) -------------------------------------------
 
 def topic(traj: str, name: str) -> str:
     """Full topic name ``/<traj>/<name>``, e.g. topic('BC1', 'camera/image_raw')."""
@@ -76,7 +76,7 @@ def frame_id(traj: str, cam: str) -> str:
 
 
 def frame_identity(traj: str, cam: str, stamp_ns: int) -> str:
-    """DESIGN §3: ``<traj>/<cam>/<stamp_ns>`` (also the image name in COLMAP models and h5 files)."""
+    """docs/design.md §3: ``<traj>/<cam>/<stamp_ns>`` (also the image name in COLMAP models and h5 files)."""
     return f"{traj}/{cam}/{int(stamp_ns)}"
 
 

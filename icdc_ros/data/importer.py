@@ -1,6 +1,6 @@
 """``icdc import-4seasons``: one 4Seasons-layout recording (real or synthetic) → one rosbag2 MCAP bag.
 
-Topics (DESIGN §4, full names, log time = header stamp), for trajectory ``<traj>``:
+Topics (docs/design.md §4, full names, log time = header stamp), for trajectory ``<traj>``:
 
 * ``/<traj>/camera/image_raw`` (mono8/rgb8, frame ``<traj>_cam0``), ``camera/camera_info``,
   ``camera/pose`` (PoseStamped in ``map``: GNSS anchor or VIO-placed, see ``fourseasons``);

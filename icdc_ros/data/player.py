@@ -4,7 +4,7 @@ It turns one or more bags into one lazy stream of ``PlayItem`` (published topic 
 stamp, replay time, /clock value, CDR bytes) that the node publishes as it is; memory stays bounded
 (rosbags reads chunk by chunk; the start-aligned merge holds one message per bag).
 
-Timeline (DESIGN §4):
+Timeline (docs/design.md §4):
 
 - ``align='sequential'`` (default): bags play one after another; a bag's replay time is its time
   since its first message plus the durations of the bags before it; /clock = the bag's stamp;
@@ -22,7 +22,7 @@ Timeline (DESIGN §4):
 Topic filter entries are full names (``/BC1/camera/image_raw``) or suffixes of the name
 (``camera/pose`` selects it for every trajectory). ``namespace_remap`` entries ``OLD=NEW`` replace a
 leading name prefix (``/BC1=/query``: ``/BC1/camera/pose`` → ``/query/camera/pose``).
-With ``poses_file`` (DESIGN §5 poses.txt, T_w_c, quaternion x y z w), ``/<traj>/camera/pose`` and
+With ``poses_file`` (docs/design.md §5 poses.txt, T_w_c, quaternion x y z w), ``/<traj>/camera/pose`` and
 ``/<traj>/camera1/pose`` carry the file's pose of frame ``<traj>/cam0|cam1/<stamp_ns>``; a frame
 missing from the file gets no pose message (counted in ``Player.poses_missing``) so refined and
 unrefined poses never mix.

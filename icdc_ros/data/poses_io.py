@@ -1,4 +1,4 @@
-"""poses.txt (DESIGN §5): ``frame_identity tx ty tz qx qy qz qw`` per line, T_w_c (camera-to-world),
+"""poses.txt (docs/design.md §5): ``frame_identity tx ty tz qx qy qz qw`` per line, T_w_c (camera-to-world),
 quaternion x, y, z, w; ``#`` starts a comment line. The one reader/writer of the format."""
 from __future__ import annotations
 

@@ -53,10 +53,20 @@ def street_depth(cam: PinholeCamera, T_w_c: np.ndarray) -> np.ndarray:
     return best.reshape(cam.height, cam.width)
 
 
-def true_targets(depth_i, depth_j, K_i, K_j, T_w_i, T_w_j) -> np.ndarray:
-    """H×W×2 true targets in J of I's pixels (NaN where occluded or out of view), from true depth/poses."""
-    return dense_correspondences(depth_i, depth_j, K_i, K_j, T_w_i, T_w_j, alpha_px=0.5, beta_m=0.05,
-                                 dtype=torch.float64).aflow
+def true_targets(depth_i, depth_j, K_i, K_j, T_w_i, T_w_j, rel_depth: float = 0.0) -> np.ndarray:
+    """H×W×2 true targets in J of I's pixels (NaN where occluded or out of view), from true depth/poses.
+    ``rel_depth`` > 0: the visibility test's depth tolerance is max(5 cm, rel_depth × z) instead of 5 cm — for
+    truth depth stored with fewer mantissa bits (relative rounding error up to 2^−(bits+1) in each of I's and
+    J's depth), where 5 cm rejects correct far pixels."""
+    r = dense_correspondences(depth_i, depth_j, K_i, K_j, T_w_i, T_w_j, alpha_px=0.5,
+                              beta_m=0.05 if rel_depth <= 0 else float("inf"), dtype=torch.float64)
+    if rel_depth <= 0:
+        return r.aflow
+    xi, yi = np.rint(r.matches[:, 0]).astype(int), np.rint(r.matches[:, 1]).astype(int)
+    far = np.abs(r.depth_err_m) > np.maximum(0.05, rel_depth * np.asarray(depth_i)[yi, xi])
+    aflow = r.aflow.copy()
+    aflow[yi[far], xi[far]] = np.nan
+    return aflow
 
 
 def score_matches(matches: np.ndarray, truth_aflow: np.ndarray) -> dict:
@@ -86,16 +96,17 @@ def full_resolution_truth(frame) -> np.ndarray:
     return d
 
 
-def quality_table(pairs, sources: dict, alphas_betas=((2.0, 0.15),)) -> list[dict]:
+def quality_table(pairs, sources: dict, alphas_betas=((2.0, 0.15),), truth_rel_depth: float = 0.0) -> list[dict]:
     """Rows (source, α, β, precision = within 2 px, within 1 px, density, oracle density, density vs oracle)
     over ``pairs`` of (frame_i, frame_j) Frames with true depth (``.depth``) and true poses; ``sources``:
     name → factory(α, β) of a source (``DenseDepthSource``-like; a sparse source may ignore α, β). Pixels are
-    the images' full-resolution pixels throughout; the oracle is true depth at full resolution."""
+    the images' full-resolution pixels throughout; the oracle is true depth at full resolution.
+    ``truth_rel_depth``: :func:`true_targets`' ``rel_depth`` (for truth depth of fewer mantissa bits)."""
     truths, oracle = {}, {}
     for fi, fj in pairs:
         Di, Dj = full_resolution_truth(fi), full_resolution_truth(fj)
         key = (fi.name, fj.name)
-        truths[key] = true_targets(Di, Dj, fi.camera.K, fj.camera.K, fi.T_w_c, fj.T_w_c)
+        truths[key] = true_targets(Di, Dj, fi.camera.K, fj.camera.K, fi.T_w_c, fj.T_w_c, truth_rel_depth)
         oracle[key] = dense_correspondences(Di, Dj, fi.camera.K, fj.camera.K, fi.T_w_c, fj.T_w_c).stats["kept"]
     pixels = sum(fi.camera.width * fi.camera.height for fi, _ in pairs)
     n_oracle = sum(oracle.values())

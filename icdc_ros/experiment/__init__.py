@@ -10,7 +10,7 @@ output exists is skipped):
 2. NeRF blocks per training trajectory: taken from ``--nerf ROOT`` (``ROOT/<place>/<traj>/blocks.json``,
    provenance-checked against the bags when rendering; the committed sample has ``bags/nerf/``), else
    trained into ``nerf/<place>`` with ``--nerf-minutes``;
-3. ``depth/``: NeRF depth of every training frame at ``--render-scale`` (DESIGN §5 files);
+3. ``depth/``: NeRF depth of every training frame at ``--render-scale`` (docs/design.md §5 files);
 4. ``data/<source>/<place>``: correspondence datasets — ``homography`` (R2D2's and SiLK's own
    self-supervision), ``sparse`` (the refined map's points), ``icdc`` (NeRF depth, loop + depth tests),
    ``oracle`` (the synthetic ground-truth depth);

@@ -43,8 +43,8 @@ class ExperimentConfig:
     lr: float = 1e-4
     sampler: str = "r2d2"                  # R2D2 training pipeline: naver/r2d2's (r2d2) or our own (ours)
     poses: str = "map"                     # render and reproject at the refined map's poses (map) or the bags' (bag)
-    max_keypoints: int = 256               # per image, every network (keypoint_rule); calibrated with the sample
+    max_keypoints: int = 512               # per image, every network (keypoint_rule); the sample's calibrated k
     keypoint_rule: str = "top-k"           # features.registry.KEYPOINT_RULES
-    r2d2_options: dict = field(default_factory=lambda: {"min_size": 64})  # pyramid on 200-px images
+    r2d2_options: dict = field(default_factory=lambda: {"min_size": 64})  # pyramid down to 64 px (calibrated with the sample)
     bench_poses: str = "auto"              # truth | map | auto (truth when the bags have it)
     threads: int = 0                       # torch intra-op threads (0: leave as is)

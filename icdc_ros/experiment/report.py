@@ -16,7 +16,7 @@ from typing import Callable, Iterable
 import numpy as np
 
 from icdc_ros.experiment.config import FAMILY_DEFAULT
-from icdc_ros.utils import atomic_write_text
+from icdc_ros.utils import atomic_write_text, display_paths
 
 COUNT_KEYS = ("keypoints_mean", "matches_mean", "inliers_mean")
 INTRA_GROUP = "intra (same trajectory)"
@@ -417,11 +417,14 @@ def report_markdown(report: dict) -> str:
 
 
 def write_report(run_dir: Path, report: dict) -> None:
-    """The experiment's report.json and report.md."""
+    """The experiment's report.json and report.md (paths as :func:`~icdc_ros.utils.display_path` shows them)."""
+    report = display_paths(report, run_dir)
     write_report_files(run_dir, report, report_markdown(report))
 
 
 def write_report_files(run_dir: Path, report: dict, markdown: str) -> None:
-    """``run_dir/report.json`` (``report``, numpy scalars as floats) and ``run_dir/report.md`` (``markdown``)."""
+    """``run_dir/report.json`` (``report``, numpy scalars as floats, no absolute paths) and ``run_dir/report.md``
+    (``markdown``)."""
+    report = display_paths(report, run_dir)
     atomic_write_text(Path(run_dir) / "report.json", json.dumps(report, indent=1, default=float) + "\n")
     atomic_write_text(Path(run_dir) / "report.md", markdown)

@@ -8,7 +8,7 @@ correspondences are mapped through exactly the warps applied to the pixels:
     p_crop  = A_i · p           (similarity: scale s_i about the anchor)
     p′_crop = H · A_j · T · p′  (tilt T of J's frame, scale s_j, then the random homography)
 
-Pixel centres at integer coordinates (DESIGN §3), the convention of ``cv2.warpPerspective``.
+Pixel centres at integer coordinates (docs/design.md §3), the convention of ``cv2.warpPerspective``.
 A homography-source pair is the same image twice with identity matches: the random warp is then
 the whole supervision (R2D2's "web images" pairs).
 

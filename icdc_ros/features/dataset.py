@@ -1,4 +1,4 @@
-"""Reading correspondence datasets (DESIGN §5) for extractor training, offline and online.
+"""Reading correspondence datasets (docs/design.md §5) for extractor training, offline and online.
 
 ``CorrespondenceDataset`` follows one or more ``DATA_DIR/manifest.jsonl`` files (only complete lines
 are read; ``refresh()`` picks up lines appended since), loads a pair's ``pairs/<id>.npz`` and both
@@ -6,7 +6,7 @@ frames' ``frames/<identity>.npz`` on demand (frames are cached, bounded), and co
 unreadable manifest lines, pairs whose file is missing or broken, empty pairs. The held-out split is
 a deterministic function of the pair id, so it is the same offline, online and on every DDP rank.
 
-Correspondences are sparse ``x_i y_i x_j y_j`` rows (DESIGN §3 pixels); ``aflow_to_matches`` /
+Correspondences are sparse ``x_i y_i x_j y_j`` rows (docs/design.md §3 pixels); ``aflow_to_matches`` /
 ``matches_to_aflow`` convert from / to R2D2's dense absolute flow (H×W×2, NaN holes).
 """
 from __future__ import annotations
@@ -69,7 +69,7 @@ class CorrespondenceDataset:
         self.data_dirs = [Path(d) for d in data_dirs]
         for d in self.data_dirs:
             if require and not (d / MANIFEST).is_file():
-                raise InputError(f"correspondence dataset {d}: no {MANIFEST} (DESIGN §5 layout expected)")
+                raise InputError(f"correspondence dataset {d}: no {MANIFEST} (docs/design.md §5 layout expected)")
         self.entries: list[tuple[Path, dict]] = []
         self.skipped: Counter = Counter()
         self._offsets = {d: 0 for d in self.data_dirs}

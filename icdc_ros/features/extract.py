@@ -1,4 +1,4 @@
-"""``icdc extract``: local features of images into an hloc-layout ``features.h5`` (DESIGN §5, §10).
+"""``icdc extract``: local features of images into an hloc-layout ``features.h5`` (docs/design.md §5, §8).
 
     icdc extract --extractor r2d2_default --max-keypoints 5000 --out features.h5 IMG...
 

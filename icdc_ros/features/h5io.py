@@ -1,4 +1,4 @@
-"""hloc-layout feature and match files (DESIGN §5), read and written in one place.
+"""hloc-layout feature and match files (docs/design.md §5), read and written in one place.
 
 ``features.h5``: one group per image name (a ``/`` in a name nests groups, as in hloc) holding
 ``keypoints`` (N×2 float32, x = column, y = row, pixel centres at integers), ``descriptors``

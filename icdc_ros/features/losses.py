@@ -1,7 +1,7 @@
-"""R2D2's losses and iCDC's adapted total loss (paper appendix; DESIGN §6).
+"""R2D2's losses and iCDC's adapted total loss (paper appendix; docs/design.md §6).
 
 Symbols: images I, I′ with descriptor maps D, D′, reliability R, R′, repeatability S, S′; a pair's
-correspondences p_k ↔ p′_k, k = 1…N (pixels, centres at integer coordinates, DESIGN §3).
+correspondences p_k ↔ p′_k, k = 1…N (pixels, centres at integer coordinates, docs/design.md §3).
 
     L_peaky = 1 − mean_{windows}( max_{N×N} S − mean_{N×N} S )                   (R2D2, N = 16)
     L_cosim = 1 − cos( S[p₁…p_N], S′[p′₁…p′_N] )            (appendix: per point, not per patch)
@@ -132,7 +132,7 @@ class ReliabilityLoss(nn.Module):
 
 @dataclass(frozen=True)
 class R2D2LossConfig:
-    """Weights and sampler settings; the numbers are naver/r2d2's defaults (DESIGN §6), except our sampler."""
+    """Weights and sampler settings; the numbers are naver/r2d2's defaults (docs/design.md §6), except our sampler."""
 
     N: int = 16                        # peakiness window (R2D2 N = 16)
     kappa: float = 0.5                 # AP threshold κ

@@ -1,4 +1,4 @@
-"""The project's one matcher (DESIGN §5): mutual nearest neighbours on L2-normalised descriptors.
+"""The project's one matcher (docs/design.md §5): mutual nearest neighbours on L2-normalised descriptors.
 
 Batched torch, CPU or CUDA. For unit descriptors the squared distance is ``2 - 2 d0·d1``, so a
 similarity matrix S = D0ᵀ D1 gives everything: nearest neighbour = argmax S, Lowe's ratio test on

@@ -11,7 +11,7 @@ is three 2x2 convs. From the 128-D trunk output ``x``:
 Keypoints are local maxima of S (3x3) with S >= 0.7 and R >= 0.7, scored by R*S, over an image
 pyramid (factor 2^0.25, longest side 256..1024, scale <= 1), the top-k kept.
 
-Coordinates (DESIGN §3): x = column, y = row, pixel centre at integer coordinates of the full
+Coordinates (docs/design.md §3): x = column, y = row, pixel centre at integer coordinates of the full
 image. The official code maps a level's pixel index ``i`` to ``i * W / w``; pixel ``i``'s centre
 is at ``(i + 0.5) * W / w - 0.5`` (bilinear resize with align_corners=False), which is what we
 return. ``official_to_ours`` converts official keypoints (e.g. the golden files) the same way.

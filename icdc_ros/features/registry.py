@@ -38,7 +38,7 @@ class Extractor(Protocol):
     descriptor_dim: int
 
     def extract(self, image: np.ndarray) -> dict[str, np.ndarray]:
-        """uint8 HxW or HxWx3 (RGB) -> dict(keypoints N×2 float32 [ours, DESIGN §3], descriptors D×N, scores N, ...)."""
+        """uint8 HxW or HxWx3 (RGB) -> dict(keypoints N×2 float32 [ours, docs/design.md §3], descriptors D×N, scores N, ...)."""
 
     def describe(self, image: np.ndarray, keypoints: np.ndarray, scales: np.ndarray | None = None) -> np.ndarray:
         """Descriptors D×N at the given keypoints (N×2), without detecting."""

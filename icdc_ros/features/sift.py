@@ -1,6 +1,6 @@
 """SIFT (OpenCV) as an ``Extractor``: the embedded default, no weights needed.
 
-Keypoints are OpenCV's (x = column, y = row, pixel centres at integers — our convention, DESIGN §3);
+Keypoints are OpenCV's (x = column, y = row, pixel centres at integers — our convention, docs/design.md §3);
 descriptors are RootSIFT (L1-normalise, square root; Arandjelović & Zisserman 2012), 128×N float32,
 so that the mutual-NN matcher's cosine similarity behaves like the Hellinger kernel. ``scores`` are
 the detector responses, ``scales`` the keypoint sizes (px).

@@ -437,7 +437,7 @@ def _plain(d):
 
 # ------------------------------------------------------------------------------------------ CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", nargs="+", required=True, metavar="DATA_DIR", help="correspondence datasets (DESIGN §5)")
+    parser.add_argument("--data", nargs="+", required=True, metavar="DATA_DIR", help="correspondence datasets (docs/design.md §5)")
     parser.add_argument("--extractor", choices=EXTRACTORS, default="r2d2")
     parser.add_argument("--out", required=True, metavar="CKPT_DIR", help="checkpoint directory (latest.pt = newest)")
     parser.add_argument("--init", metavar="W", help="initial weights (R2D2 default: the official ones; 'none' = random)")

@@ -1,5 +1,5 @@
 """Pinhole camera: pixels are (x = column, y = row) with the pixel centre at integer coordinates
-(DESIGN §3, as hloc's features and R2D2 at full scale). Depth is z-depth in metres."""
+(docs/design.md §3, as hloc's features and R2D2 at full scale). Depth is z-depth in metres."""
 from __future__ import annotations
 
 from dataclasses import dataclass

@@ -1,5 +1,5 @@
 """Pose-based pair selection: the one module that maps, the benchmark and training use
-(DESIGN §5, last paragraph). Every function walks frames in stamp order and is deterministic, so
+(docs/design.md §5, last paragraph). Every function walks frames in stamp order and is deterministic, so
 a ROS node and its offline twin that feed the same frames get the same pairs.
 
 Frames are given as arrays: ``centers`` N×3 camera centres and ``axes`` N×3 optical axes (or whole

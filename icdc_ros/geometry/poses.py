@@ -1,6 +1,6 @@
 """SE(3) poses, quaternions, angular errors and interpolation.
 
-Convention (DESIGN §3): a pose is ``T_w_c`` (camera-to-world), a 4×4 float64 array; the camera
+Convention (docs/design.md §3): a pose is ``T_w_c`` (camera-to-world), a 4×4 float64 array; the camera
 frame is OpenCV's (x right, y down, z forward). Quaternions are (x, y, z, w) everywhere in this
 package; COLMAP text and hloc pose files write (w, x, y, z) and are converted at that boundary.
 """

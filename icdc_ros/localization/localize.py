@@ -8,7 +8,7 @@ extract (``--extractor``), retrieve ``k`` map images (global descriptor, or the 
 ground-truth pose with ``truth``), 2D–3D matches, PnP + RANSAC + refinement (``pose.py``); fewer than
 ``min_inliers`` inliers is a failure (reported with its reason, no pose).
 
-RUN_DIR: ``poses.txt`` (localized frames, T_w_c, DESIGN §5), ``results_hloc.txt`` (hloc's
+RUN_DIR: ``poses.txt`` (localized frames, T_w_c, docs/design.md §5), ``results_hloc.txt`` (hloc's
 ``localize_sfm`` results format: ``name qw qx qy qz tx ty tz`` of cam_from_world, name = the frame
 identity), ``queries.jsonl`` (one line per query: ok, reason, inliers, matches, retrieved map images,
 covariance, latency per stage) and ``summary.json`` (with errors against ``ground_truth/pose`` when the

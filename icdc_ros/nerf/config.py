@@ -125,7 +125,7 @@ def device() -> torch.device:
 def threads_from_env() -> int:
     """For the NeRF verbs' and the depth_renderer node's processes: on CPU, torch intra-op threads =
     $ICDC_TORCH_THREADS (default 1: on a shared, loaded machine more OpenMP threads spin against each other
-    and a training step gets slower; DESIGN §9). Returns the count. Only process entry points call it: a
+    and a training step gets slower; docs/design.md §7). Returns the count. Only process entry points call it: a
     library call that changed it would change the thread count of every later stage of its caller."""
     n = max(1, int(os.environ.get("ICDC_TORCH_THREADS", "1")))
     if not torch.cuda.is_available():

@@ -1,6 +1,6 @@
 """Export a block's training frames as nerfstudio's ``transforms.json`` (+ images/ PNGs), so the same block
 can be trained with nerfstudio's depth-nerfacto and its depth read back through
-``icdc correspondences --source depth:DIR`` (DESIGN §5 depth files). nerfstudio's camera convention is
+``icdc correspondences --source depth:DIR`` (docs/design.md §5 depth files). nerfstudio's camera convention is
 OpenGL (x right, y up, z back): transform_matrix = T_w_c · diag(1, −1, −1, 1). Intrinsics: nerfstudio
 puts pixel centres at +0.5, so cx, cy get +0.5 here.
 

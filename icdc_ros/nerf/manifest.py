@@ -1,4 +1,4 @@
-"""NeRF directory layout (DESIGN §5) and its files.
+"""NeRF directory layout (docs/design.md §5) and its files.
 
 ``NERF_DIR/<traj>/blocks.json``: the trajectory's partition (blocks, frame identities, designated block
 per frame, held-out frames, provenance). ``NERF_DIR/<traj>/block_<k>.json``: one block's manifest

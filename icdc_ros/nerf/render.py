@@ -1,5 +1,5 @@
 """Depth rendering from block NeRFs: ``load_renderer`` (the contract the correspondence generator and the
-``depth_renderer`` node use) and ``icdc render-depth`` (DESIGN §5 depth files).
+``depth_renderer`` node use) and ``icdc render-depth`` (docs/design.md §5 depth files).
 
 ``load_renderer(nerf_dir, traj).render_depth(T_w_c, camera)`` → H×W float32 z-depth in metres (NaN =
 not absorbed / no block), rendered by the frame's designated block: the block whose core box holds the
@@ -151,7 +151,7 @@ def load_renderer(nerf_dir: Path, traj: str) -> TrajectoryRenderer:
 
 
 def write_depth(out_dir: Path, frame: str, depth: np.ndarray) -> Path:
-    """DESIGN §5: DIR/<traj>/<cam>/<stamp_ns>.npy (float32, NaN invalid), atomically."""
+    """docs/design.md §5: DIR/<traj>/<cam>/<stamp_ns>.npy (float32, NaN invalid), atomically."""
     import io
 
     traj, cam, stamp = bagio.parse_frame_identity(frame)
@@ -198,7 +198,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def render_bag(nerf_dir: Path, bag: Path, out: Path, frames: str = "all", scale: float = 1.0,
                overwrite: bool = False, poses: Path | None = None) -> dict:
-    """The library twin of ``icdc render-depth``: depth files of the bag's frames (DESIGN §5) under ``out``
+    """The library twin of ``icdc render-depth``: depth files of the bag's frames (docs/design.md §5) under ``out``
     (refused when ``out/<traj>`` exists, unless ``overwrite``); returns counts.
 
     ``poses`` (a map's poses.txt or its directory, :func:`~icdc_ros.data.poses_io.read_map_poses`):

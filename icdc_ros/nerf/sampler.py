@@ -15,7 +15,7 @@ Samplers (``NerfConfig.sampler``):
   field without gradient; then ``n_fine`` + 1 interval edges importance-sampled from those weights, where
   the field is evaluated with gradient and rendered (the proposal pass of mip-NeRF 360 with the field
   as its own proposal, and instant-ngp's grid to skip empty space).
-- ``naive``: one pass of ``n_naive`` samples uniform in disparity (DESIGN §9 baseline).
+- ``naive``: one pass of ``n_naive`` samples uniform in disparity (docs/design.md §7 baseline).
 
 Depth (``depth``): the z-depth where the accumulated opacity first reaches ``opacity_threshold``,
 interpolated exactly inside its interval for piecewise-constant density:

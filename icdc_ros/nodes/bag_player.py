@@ -1,4 +1,4 @@
-"""``bag_player`` node and its twin ``icdc play``: replay bags as ROS 2 topics (DESIGN §4).
+"""``bag_player`` node and its twin ``icdc play``: replay bags as ROS 2 topics (docs/design.md §4).
 
 The node only wires ``icdc_ros.data.player.Player`` (the scheduler) to publishers: the bag's CDR
 bytes are published as they are (no deserialisation), one publisher per topic under the bag's name

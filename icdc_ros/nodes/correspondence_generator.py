@@ -1,5 +1,5 @@
 """``correspondence_generator`` node: depth + pose (+ image) of every configured trajectory in,
-training pairs with iCDC correspondences out (DESIGN §4, §5); twin: ``icdc correspondences``.
+training pairs with iCDC correspondences out (docs/design.md §4, §5); twin: ``icdc correspondences``.
 
 Per trajectory it subscribes ``<traj>/<image_topic>``, ``camera_info``, ``<pose_topic>``,
 ``<depth_topic>`` (32FC1 z-depth, NaN invalid) and optionally ``<depth_info_topic>`` (depth camera at
@@ -49,7 +49,7 @@ PARAMS = {
                           read_only=True),
     "places": Param([], "TRAJ=PLACE entries; a trajectory not listed takes its place from its latched domain topic",
                     read_only=True),
-    "output_dir": Param("correspondences", "dataset directory (DESIGN §5) the pairs are written to", read_only=True),
+    "output_dir": Param("correspondences", "dataset directory (docs/design.md §5) the pairs are written to", read_only=True),
     "image_topic": Param("camera/image_raw", "image topic under <traj>/", read_only=True),
     "camera_info_topic": Param("camera/camera_info", "camera_info of the image under <traj>/", read_only=True),
     "pose_topic": Param("camera/pose", "pose topic (PoseStamped T_w_c in map) under <traj>/", read_only=True),
@@ -86,7 +86,7 @@ MAX_PENDING = 200  # frames per trajectory waiting for the domain topic
 
 
 def correspondences_cloud(p: GeneratedPair) -> PointCloud2:
-    """PointCloud2 of a pair (DESIGN §4): N points, float32 fields x_i y_i x_j y_j loop_err_px depth_err_m."""
+    """PointCloud2 of a pair (docs/design.md §4): N points, float32 fields x_i y_i x_j y_j loop_err_px depth_err_m."""
     r = p.result
     data = np.concatenate([r.matches, r.loop_err_px[:, None], r.depth_err_m[:, None]], 1).astype("<f4")
     msg = PointCloud2()

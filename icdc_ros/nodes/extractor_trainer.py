@@ -1,7 +1,7 @@
 """``extractor_trainer`` node: trains an extractor online as the correspondence generator fills its
 dataset; twin of ``icdc train-extractor`` (the same ``icdc_ros.features.train.Trainer``).
 
-* follows ``data_dirs``' manifests (DESIGN §5): polled every ``poll_period_s`` and at once on each
+* follows ``data_dirs``' manifests (docs/design.md §5): polled every ``poll_period_s`` and at once on each
   ``correspondences/pairs`` announcement (std_msgs/String JSON; a ``data_dir`` key adds that dataset);
 * trains on a bounded replay buffer: the newest ``replay_size`` training pairs (held-out pairs never
   train; they give the held-out loss);
@@ -34,7 +34,7 @@ from icdc_ros.utils import InputError
 
 NODE_NAME = "extractor_trainer"
 PARAMS = {
-    "data_dirs": Param([], "correspondence dataset directories (DESIGN §5) to follow", read_only=True),
+    "data_dirs": Param([], "correspondence dataset directories (docs/design.md §5) to follow", read_only=True),
     "out_dir": Param("checkpoints/extractor", "checkpoint directory (latest.pt = newest complete checkpoint)", read_only=True),
     "extractor": Param("r2d2", f"network to train: {' | '.join(EXTRACTORS)}", read_only=True, check=one_of(*EXTRACTORS)),
     "init": Param("", "initial weights; empty = R2D2's official weights / SiLK from scratch; 'none' = random", read_only=True),

@@ -1,4 +1,4 @@
-"""``localizer`` node: localizes a query trajectory's images against a prior map (DESIGN §4); twin:
+"""``localizer`` node: localizes a query trajectory's images against a prior map (docs/design.md §4); twin:
 ``icdc localize`` (the same ``icdc_ros.localization.localize.Localizer``).
 
 Subscribes ``<image_topic>`` + ``<camera_info_topic>`` (``camera/...``; under ``<trajectory>/`` when

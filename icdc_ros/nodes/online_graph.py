@@ -81,7 +81,7 @@ def spin_graph(trajs: dict[str, Path], query_bag: Path, map_bags: list[Path], ne
         rec = Recorder(trajs)
         player = BagPlayerNode(node_name="train_player", parameter_overrides=params(
             bags=[str(b) for b in trajs.values()], rate=0.0, topics=TRAIN_TOPICS, poses_file=str(tmp / "poses_train.txt"),
-            qos_depth=30, wait_for_subscribers=8 * len(trajs), progress_period_s=10.0))
+            qos_depth=30, wait_for_subscribers=8 * len(trajs), progress_period_s=10.0, decompress=True))
         nodes += [*renderers, gen, loc, rec, player]
         errors = [e for r in renderers for e in r.errors] + loc.errors + player.errors
         if cfg.view or cfg.view_record:  # watching only: it subscribes, never publishes into the graph
@@ -100,7 +100,7 @@ def spin_graph(trajs: dict[str, Path], query_bag: Path, map_bags: list[Path], ne
         def make_query_player(k: int):
             qp = BagPlayerNode(node_name=f"query_player_{k}", parameter_overrides=params(
                 bags=[str(query_bag)], rate=0.0, topics=QUERY_TOPICS, namespace_remap=[f"/{q_traj}=/{QUERY_NS}"],
-                publish_clock=False, qos_depth=30, wait_for_subscribers=2, progress_period_s=10.0))
+                publish_clock=False, qos_depth=30, wait_for_subscribers=2, progress_period_s=10.0, decompress=True))
             nodes.append(qp)
             return qp
 

@@ -1,5 +1,5 @@
 """The online graph of the main job as a library: the paper's pipeline as ROS 2 nodes in ONE process,
-ONE executor, and the main job around it. No module here imports ROS (DESIGN §2): ``online`` runs the
+ONE executor, and the main job around it. No module here imports ROS (docs/design.md §2): ``online`` runs the
 graph around a node wiring handed in, ``icdc_ros.nodes.online_graph.run_online_graph`` is that run with
 its nodes, and the launch scripts compose the two.
 

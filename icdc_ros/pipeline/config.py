@@ -14,14 +14,14 @@ class OnlineConfig:
     9 minutes on 2 cores (bench/RESULTS_pipeline.md); GPU users scale up steps, batch, crop,
     query_every → 1, map_every → 1."""
 
-    render_scale: float = 0.25             # 0.125 left a median 11 matches per pair (most dropped by the crop)
+    render_scale: float = 0.125            # 50×25 renders of the 400×200 sample (0.25: 8× the time per frame on 2 cores, bench/RESULTS_sample.md)
     train_steps: int = 60                  # extractor_trainer max_steps (≥ 60 of 2 × 128²: the experiment-protocol budget)
     batch: int = 2
     crop: int = 128
     checkpoint_every_steps: int = 60       # also the held-out loss period; one checkpoint (each costs the localizer a map re-description)
-    r2d2_options: dict = field(default_factory=lambda: {"min_size": 64})  # R2D2 pyramid for 200x100 images
-    max_keypoints: int = 256               # the sample's calibrated k (docs/experiment_protocol.md)
-    timeout_s: float = 780.0               # hard bound on the whole graph (inside the main job's 15 minutes)
+    r2d2_options: dict = field(default_factory=lambda: {"min_size": 64})  # R2D2 pyramid down to 64 px (the calibration's)
+    max_keypoints: int = 512               # the sample's calibrated k (bench/RESULTS_sample.md)
+    timeout_s: float = 1200.0              # hard bound on the whole graph (a hang ends with a report, not never)
     lr: float = 1e-4
     seed: int = 0
     device: str = ""                       # cpu | cuda ('' = cuda when present)

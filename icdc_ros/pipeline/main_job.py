@@ -40,7 +40,7 @@ class MainJobOptions:
     nerf_minutes: float = 0.5
     nerf_config: str = ""                  # JSON NerfConfig overrides
     online_config: str = ""                # JSON OnlineConfig overrides
-    max_keypoints: int = 256               # per image (the sample's calibrated k, docs/experiment_protocol.md)
+    max_keypoints: int = 512               # per image (the sample's calibrated k, bench/RESULTS_sample.md)
     keypoint_rule: str = "top-k"           # the benchmarks' rule (features.registry.KEYPOINT_RULES)
     r2d2_options: str = '{"min_size": 64}'  # JSON
     view: dict = field(default_factory=dict)  # live-view OnlineConfig keys (view, view_port, view_record)

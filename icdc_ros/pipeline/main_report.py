@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 from icdc_ros.experiment.report import methods_tables, write_report_files
+from icdc_ros.utils import display_paths
 
 
 def _f(x, fmt="{:.1f}") -> str:
@@ -78,7 +79,8 @@ def report_markdown(run_dir: Path, report: dict) -> str:
 
 
 def write_report(run_dir: Path, report: dict) -> None:
-    """The main job's report.json and report.md."""
+    """The main job's report.json and report.md (paths as :func:`~icdc_ros.utils.display_path` shows them)."""
+    report = display_paths(report, run_dir)
     write_report_files(run_dir, report, report_markdown(run_dir, report))
 
 

@@ -18,7 +18,7 @@ from icdc_ros.pipeline.inputs import check_inputs, merge_poses
 from icdc_ros.pipeline.metrics import jsonable
 from icdc_ros.pipeline.query_map import build_query_map
 from icdc_ros.pipeline.report import write_depth_reports, write_localization
-from icdc_ros.utils import atomic_path, check_output_path, logger
+from icdc_ros.utils import atomic_path, check_output_path, display_paths, logger
 
 # spin(trajs, query_bag, map_bags, nerf_dir_for, tmp, weights, cfg, deadline) -> the collected result
 SpinGraph = Callable[[dict, Path, list, dict, Path, Path, OnlineConfig, float], dict]
@@ -60,5 +60,5 @@ def run_online_graph(train_bags: list[Path], query_bag: Path, map_bags: list[Pat
                             "nerf_dir_for": {k: str(v) for k, v in nerf_dir_for.items()}, "r2d2_weights": str(r2d2_weights)}
         result = json.loads(json.dumps(result, default=jsonable).replace(str(tmp), str(out_dir)))
         # the summary goes in with the rest: a killed process leaves the whole directory or none of it
-        (tmp / "online.json").write_text(json.dumps(result, indent=1) + "\n")
+        (tmp / "online.json").write_text(json.dumps(display_paths(result, out_dir), indent=1) + "\n")
     return result

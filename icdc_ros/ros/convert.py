@@ -1,4 +1,4 @@
-"""rclpy messages ↔ numpy / geometry (DESIGN §3 conventions).
+"""rclpy messages ↔ numpy / geometry (docs/design.md §3 conventions).
 
 Decoders are bagio's: they read fields by name, so they work on rclpy messages as on rosbags
 ones. Encoders build the rosbags message with bagio's builder and hand its CDR bytes to rclpy —

@@ -1,4 +1,4 @@
-"""QoS per topic kind (DESIGN §4).
+"""QoS per topic kind (docs/design.md §4).
 
 - sensor streams a node subscribes (images, rendered depth, camera_info, poses): ``sensor_data`` =
   best-effort keep-last by default, which matches best-effort drivers and reliable publishers alike

@@ -1,4 +1,4 @@
-"""``icdc refine-map``: joint map of a place from its trajectory bags (paper §III, DESIGN §5).
+"""``icdc refine-map``: joint map of a place from its trajectory bags (paper §III, docs/design.md §5).
 
     icdc refine-map --bags B1 B2 ... --out MAP_DIR [--pairs-too] [--gnss-only]
 

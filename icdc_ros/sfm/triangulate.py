@@ -1,7 +1,7 @@
 """Tracks from pairwise matches, triangulation with known poses, and bundle adjustment (pycolmap).
 
 Images are indexed 0…N−1 in the caller's order; pycolmap image ids are index + 1. Keypoints are in
-our convention (pixel centres at integers) and get +0.5 at the pycolmap boundary only (DESIGN §3).
+our convention (pixel centres at integers) and get +0.5 at the pycolmap boundary only (docs/design.md §3).
 Poses are T_w_c; pycolmap's ``cam_from_world`` is their inverse.
 """
 from __future__ import annotations

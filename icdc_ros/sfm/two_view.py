@@ -3,7 +3,7 @@
 Keypoints are in our pixel convention (centres at integers); ``K0``/``K1`` are the matching
 intrinsics. The result (R, t) maps camera-0 points into camera 1: x₁ = R x₀ + t (= ``T_1_0`` of
 ``geometry.relative_pose``), t of unit norm. A failed estimate (too few matches, no model) has
-``ok = False`` and a ``reason``; callers count it as 180° (DESIGN §6). ``threshold_px`` is the
+``ok = False`` and a ``reason``; callers count it as 180° (docs/design.md §6). ``threshold_px`` is the
 Sampson/epipolar inlier threshold in pixels. Every estimator is seeded.
 """
 from __future__ import annotations

@@ -2,7 +2,7 @@
 MCAP recording of the same channels, fed with numpy / plain values by whoever runs the pipeline (the
 ``live_view`` node, the player, the main job).
 
-Channels are named after the ROS topic they show (DESIGN §4) and use Foxglove's own schemas where one
+Channels are named after the ROS topic they show (docs/design.md §4) and use Foxglove's own schemas where one
 fits; the rest are JSON with a JSON schema:
 
 ==================================== ================================ ==========================================
@@ -27,7 +27,7 @@ channel                              schema                           content
 ``/diagnostics``                     foxglove.Log                     every node's status line
 ==================================== ================================ ==========================================
 
-Poses are ``T_w_c`` (camera-to-world, DESIGN §3), so a PoseInFrame's pose is the camera's pose in
+Poses are ``T_w_c`` (camera-to-world, docs/design.md §3), so a PoseInFrame's pose is the camera's pose in
 ``map`` as it is. Every message carries its ROS stamp (ns) as log time and in its timestamp field.
 
 Work is skipped for a channel that nobody listens to (no subscribed client, no recording), so an

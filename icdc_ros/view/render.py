@@ -1,7 +1,7 @@
 """What the live view draws, as plain numpy: rendered depth as a colour image, a correspondence pair
 side by side with its matches, and the position covariance of a pose as an ellipsoid.
 
-Pixels follow DESIGN §3 (x = column, y = row, centre at integer coordinates), which is also OpenCV's
+Pixels follow docs/design.md §3 (x = column, y = row, centre at integer coordinates), which is also OpenCV's
 drawing convention, so match coordinates are drawn as they are.
 """
 from __future__ import annotations

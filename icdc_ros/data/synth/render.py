@@ -1,6 +1,6 @@
 """Vectorised ray casting of a place (torch, CPU or CUDA; no per-pixel Python loops).
 
-Rays: one per pixel centre (integer pixel coordinates, DESIGN §3) with camera-frame direction
+Rays: one per pixel centre (integer pixel coordinates, docs/design.md §3) with camera-frame direction
 (x', y', 1), so the ray parameter *is* the z-depth. Candidate (ray, primitive) pairs come from
 each primitive's projected bounding box (its AABB clipped at the near plane), so the work grows
 with the depth complexity, not with rays × primitives; the exact analytic intersections of boxes,
