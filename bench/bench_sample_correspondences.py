@@ -22,9 +22,11 @@ the NeRF depth as the main job renders it, true depth, |error|; ``icdc eval-dept
 ``pair_<place>_<a>-<b>.png`` (NeRF-depth matches of one cross pair per domain pair, coloured by their true error).
 
     for p in P1 P2; do for b in bags/$p/*; do .venv/bin/icdc render-depth --nerf bags/nerf/$p --bag $b \\
-        --out .cache/sample_depth --scale 0.25 --poses .cache/sample_maps/$p/joint --overwrite; done; done
+        --out .cache/sample_depth --scale 0.125 --poses .cache/sample_maps/$p/joint --overwrite; done; done
+    for p in P1 P2; do .venv/bin/icdc correspondences --bags bags/$p/* --source depth:.cache/sample_depth \\
+        --out .cache/sample_twin/$p --poses .cache/sample_maps/$p/joint --overwrite; done
     .venv/bin/python bench/bench_sample_correspondences.py --places bags/P1 bags/P2 --maps .cache/sample_maps \\
-        --depth .cache/sample_depth --nerf bags/nerf --out bench/sample/correspondence_quality.md
+        --depth .cache/sample_depth --nerf bags/nerf --twin .cache/sample_twin --out bench/sample/correspondence_quality.md
 """
 from __future__ import annotations
 
@@ -39,7 +41,6 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from bench_correspondences import sample_pairs
 from icdc_ros.correspondence.sources import EDGE_RATIO, DenseDepthSource, FileDepth, PairResult, SparseMapSource
@@ -314,11 +315,13 @@ def main() -> int:
         f"Command: `.venv/bin/python {cmd}` after `icdc render-depth --scale {scale} --poses MAP_DIR/joint` of every "
         "training bag (`bench/bench_sample_correspondences.py`'s docstring)  ",
         f"Machine: {cpu_model()}, {os.cpu_count()} cores; {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC; measuring "
-        f"took {t_measure:.0f} s" + (f", the pictures {t_pics:.0f} s" if pics else "") + f" ({torch.get_num_threads()} torch thread(s); load "
+        f"took {t_measure:.0f} s" + (f", the pictures {t_pics:.0f} s" if pics else "") + f" (ICDC_TORCH_THREADS={os.environ.get('ICDC_TORCH_THREADS', '1')}; load "
         f"average {os.getloadavg()[0]:.2f} at the end: other jobs shared the cores).", "",
         "Pairs: the streaming 6 m rule (`TrainingStream`, the main job's defaults) on the refined maps' poses, per "
         "place: " + ", ".join(f"{k} {a} ({i} intra, {a - i} cross)" for k, (a, i) in n.items()) + ". NeRF depth: the "
-        f"committed blocks at the map's poses, render scale {scale} (the main job's `render_scale`), upsampled to the "
+        f"committed blocks at the map's poses, render scale {scale} ("
+        + ("the main job's" if scales == {OnlineConfig.render_scale} else
+           f"NOT the main job's {OnlineConfig.render_scale:g}") + " `render_scale`), upsampled to the "
         "image before the tests (α = 2 full-resolution px, β = 0.15 m), no edge filter, reprojected with the map's "
         "poses — the pairs the main job writes. Oracle: true depth at full resolution, true poses, α = 2 px, "
         "β = 0.15 m. Sparse map: `sparse:MAP_DIR` (map keypoints of I reprojected into J, map poses). Every match "
