@@ -72,6 +72,21 @@ def test_resume_refuses_another_protocol(synth_split_dir, tmp_path):
         Experiment(bags, tmp_path / "old", cfg)
 
 
+def test_experiment_without_weights_exits_1_with_a_report(synth_split_dir, tmp_path, monkeypatch):
+    """No official weights and no network (conftest points the download at a missing file): the experiment
+    stops with exit 1 and a report that says why r2d2_default could not run (once it crashed on it)."""
+    from icdc_ros.cli import main
+
+    monkeypatch.delenv("ICDC_R2D2_WEIGHTS", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    out = tmp_path / "run"
+    assert main(["experiment", "--bags", str(synth_split_dir / "bags"), "--out", str(out), "--methods", "r2d2_default",
+                 "--seeds", "1"]) == 1
+    rep = json.loads((out / "report.json").read_text())
+    assert "r2d2_default" in rep["methods"] and "unavailable" in rep["methods"]["r2d2_default"]
+    assert rep["complete"] and "elapsed_s" in rep
+
+
 @pytest.mark.timeout(600)
 def test_experiment_end_to_end(synth_split_dir, r2d2_weights, tmp_path, one_torch_thread):
     """Tiny run of three methods with two seeds: every number of report.json is traceable to the

@@ -298,6 +298,8 @@ class Experiment:
             if METHODS[method].source is not None and trained.is_file():
                 done[method]["training"] = json.loads(trained.read_text()).get("training")
             report = self.report(done, [m for m in order if m not in done], t0)
+        if not order:  # nothing could run (e.g. no weights): the report still says why
+            report = self.report(done, [], t0)
         return report
 
     def report(self, done: dict[str, dict], pending: list[str], t0: float) -> dict:
