@@ -423,8 +423,8 @@ def write_report(run_dir: Path, report: dict) -> None:
 
 
 def write_report_files(run_dir: Path, report: dict, markdown: str) -> None:
-    """``run_dir/report.json`` (``report``, numpy scalars as floats, no absolute paths) and ``run_dir/report.md``
-    (``markdown``)."""
-    report = display_paths(report, run_dir)
+    """``run_dir/report.json`` (``report``, numpy scalars as floats) and ``run_dir/report.md`` (``markdown``).
+    Callers pass ``report`` through :func:`~icdc_ros.utils.display_paths` first, so that the markdown built from
+    it holds no absolute paths either (``write_report``, ``pipeline.main_report.write_report``)."""
     atomic_write_text(Path(run_dir) / "report.json", json.dumps(report, indent=1, default=float) + "\n")
     atomic_write_text(Path(run_dir) / "report.md", markdown)
