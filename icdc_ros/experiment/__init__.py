@@ -26,7 +26,8 @@ The seed of a run varies the training (pair order, crops, augmentation) and the 
 default weights' spread is the estimators' alone. SuperPoint, the paper's lower bound, has no weights
 offline and is listed as unavailable.
 
-Modules: ``config`` (the methods and ExperimentConfig), ``orchestrate`` (the stages and the run),
+Modules: ``config`` (the methods and ExperimentConfig), ``orchestrate`` (the stages and the run), ``jobs``
+(``--jobs N``: the methods split over worker processes),
 ``report`` (summaries, tables, report.json / report.md), ``plots`` (figures), ``cli`` (the verb).
 """
 from icdc_ros.experiment.cli import add_arguments, run

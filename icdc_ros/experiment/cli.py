@@ -3,9 +3,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
 from pathlib import Path
 
 from icdc_ros.experiment.config import METHODS, ExperimentConfig
+from icdc_ros.experiment.jobs import partition, run_workers
 from icdc_ros.experiment.orchestrate import Experiment
 from icdc_ros.features.registry import KEYPOINT_RULES
 from icdc_ros.features.weights import WEIGHTS_HELP
@@ -40,6 +42,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--r2d2-options", default=json.dumps(d.r2d2_options), help="JSON R2D2 pyramid options")
     p.add_argument("--bench-poses", default=d.bench_poses, choices=("auto", "truth", "map"))
     p.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="worker processes sharing the run directory, the methods split between them (on a small CPU, "
+                        "N one-thread workers beat one N-thread process; icdc_ros/experiment/jobs.py)")
+    p.add_argument("--report-only", action="store_true",
+                   help="write the report of an existing run directory from its finished stages, computing nothing "
+                        "(e.g. while its --jobs workers still run); unfinished methods are listed as pending")
     p.add_argument("--resume", action="store_true", help="continue the run in --out (finished stages are kept)")
     p.add_argument("--overwrite", action="store_true", help="start afresh in an existing --out")
 
@@ -54,13 +62,17 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("; ".join(errors) or f"no bags in {args.bags}")
     if args.seeds < 1:
         raise InputError("--seeds must be >= 1")
+    if args.jobs < 1:
+        raise InputError("--jobs must be >= 1")
     try:
         r2d2_options = json.loads(args.r2d2_options) if args.r2d2_options else {}
         nerf_config = json.loads(args.nerf_config) if args.nerf_config else {}
     except json.JSONDecodeError as exc:
         raise InputError(f"--r2d2-options / --nerf-config is not JSON: {exc}") from exc
     out = Path(args.out)
-    if out.exists() and not args.resume:
+    if args.report_only and not (out / "run.json").is_file():
+        raise InputError(f"--report-only: {out} is not an experiment run directory (no run.json)")
+    if out.exists() and not (args.resume or args.report_only):
         if not args.overwrite:
             raise InputError(f"output {out} exists; pass --resume to continue it or --overwrite to start afresh")
         check_output_path(out, True, "experiment")  # only a run directory we wrote
@@ -75,14 +87,24 @@ def run(args: argparse.Namespace) -> int:
                            render_scale=args.render_scale, r2d2_steps=args.r2d2_steps, silk_steps=args.silk_steps,
                            batch=args.batch, crop=args.crop, max_keypoints=args.max_keypoints, keypoint_rule=args.keypoint_rule,
                            lr=args.lr, sampler=args.sampler, poses=args.poses,
-                           r2d2_options=r2d2_options, bench_poses=args.bench_poses, threads=args.threads)
+                           r2d2_options=r2d2_options, bench_poses=args.bench_poses, threads=args.threads,
+                           jobs=args.jobs)
     root = Path(args.bags[0]) if len(args.bags) == 1 and Path(args.bags[0]).is_dir() else None
     out.mkdir(parents=True, exist_ok=True)
     write_output_marker(out, "experiment")
+    t0 = time.time()
     exp = Experiment(bags, out, cfg, root)
-    report = exp.run()
+    groups = partition(exp.methods, args.jobs, args.seeds) if exp.methods and not args.report_only else []
+    failed = False
+    if len(groups) > 1:
+        exp.shared_stages()
+        failed = any(run_workers(args, groups, out))
+    report = exp.run(only_finished=len(groups) > 1 or args.report_only, t0=t0)
+    if args.report_only:
+        logger.info("experiment → %s/report.md: %s", out, "complete" if report["complete"] else "some methods pending")
+        return 0
     logger.info("experiment → %s/report.md (%.0f s)", out, report["elapsed_s"])
     if "r2d2_default" in cfg.methods and "r2d2_default" in exp.unavailable:
         logger.error("r2d2_default could not run: %s", exp.unavailable["r2d2_default"])
         return 1
-    return 0
+    return 1 if failed or not report["complete"] else 0

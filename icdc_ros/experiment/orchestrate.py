@@ -17,6 +17,9 @@ from icdc_ros.experiment.report import (assign_gap_reductions, mean_spread, summ
 from icdc_ros.utils import OUTPUT_MARKER, InputError, atomic_path, atomic_write_text, cpu_model, logger
 
 
+BENCHMARKS = ("relative", "absolute", "absolute_global")  # each run's benchmarks, bench/<method>/seed<k>/<kind>/
+
+
 def places_of(bags: list[Path]) -> dict[str, list[Path]]:
     """Place → its trajectory bags (the bag's domain label ``place``, else its parent folder's name)."""
     out: dict[str, list[Path]] = {}
@@ -51,7 +54,7 @@ def evaluate_method(name: str, extractor: str, weights: str | Path | None, test_
     out = Path(out)
     opts = benchmark_options(extractor, extractor_options, keypoint_rule)
     results, maps = {}, {}
-    for kind in ("relative", "absolute", "absolute_global"):
+    for kind in BENCHMARKS:
         f = out / kind / "results.json"
         if not (resume and f.is_file()):
             if ex is None:
@@ -280,14 +283,33 @@ class Experiment:
                            poses, out, seed, self.cfg.max_keypoints, self.cfg.r2d2_options, ex=ex,
                            keypoint_rule=self.cfg.keypoint_rule)
 
-    def run(self) -> dict:
+    def shared_stages(self) -> None:
+        """The stages several methods use (the refined maps: the sparse source's points, the poses iCDC
+        renders at, the benchmark's poses without truth), run once before ``--jobs`` workers split the rest."""
+        if {METHODS[m].source for m in self.methods} & {"sparse", "icdc"}:
+            for place in self.train_places:
+                self.map_dir(place)
+        if self.bench_poses != "truth":
+            self.map_dir(self.test_place)
+
+    def finished(self, method: str) -> bool:
+        """Whether every seed of ``method`` has all its benchmarks written (then its report needs no work)."""
+        return all((self.run_dir / "bench" / method / f"seed{s}" / k / "results.json").is_file()
+                   for s in range(self.cfg.seeds) for k in BENCHMARKS)
+
+    def run(self, only_finished: bool = False, t0: float | None = None) -> dict:
         """Every method × seed; the report is rewritten after each method (pending ones are listed), so an
-        interrupted run still has a valid report of what finished, and ``--resume`` completes it."""
-        t0 = time.time()
+        interrupted run still has a valid report of what finished, and ``--resume`` completes it. With
+        ``only_finished`` (the ``--jobs`` parent assembling its workers' stages) nothing is computed: a
+        method with a stage missing is listed as pending. ``t0``: when this invocation began (its
+        ``elapsed_s``; default now)."""
+        t0 = time.time() if t0 is None else t0
         done: dict[str, dict] = {}
         order = sorted(self.methods, key=lambda m: METHODS[m].source == "icdc")  # NeRF-depth methods last
         report = {}
         for method in order:
+            if only_finished and not self.finished(method):
+                continue
             runs = []
             for seed in range(self.cfg.seeds):
                 logger.info("experiment: %s seed %d", method, seed)
@@ -298,8 +320,8 @@ class Experiment:
             if METHODS[method].source is not None and trained.is_file():
                 done[method]["training"] = json.loads(trained.read_text()).get("training")
             report = self.report(done, [m for m in order if m not in done], t0)
-        if not order:  # nothing could run (e.g. no weights): the report still says why
-            report = self.report(done, [], t0)
+        if not order or len(done) < len(order):  # nothing could run (e.g. no weights) / some are pending
+            report = self.report(done, [m for m in order if m not in done], t0)
         return report
 
     def report(self, done: dict[str, dict], pending: list[str], t0: float) -> dict:

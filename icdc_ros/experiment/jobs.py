@@ -1,0 +1,122 @@
+"""``icdc experiment --jobs N``: the methods split over N worker processes that share the run directory.
+
+On a small CPU, N one-thread processes do more work per second than one process with N threads (R2D2
+on the 400×200 sample, AMD EPYC 2 cores: 3.8 s per image on one thread, 2.6 s on two — two workers
+extract 2 images per 3.8 s, one process 1 per 2.6 s; bench/experiment/README.md). Every stage of the
+experiment is already a file of its own (``orchestrate.Experiment``), so workers only have to own
+disjoint stages:
+
+- a method's stages (its dataset, its trainings, its benchmarks) belong to the one worker it is given;
+  every method has its own training source, so no two workers write one dataset;
+- the stages several methods share (the refined maps) run here, before the workers start;
+- each worker records its stage times in its own ``timings/<pid>.json``; the report sums them.
+
+The workers are ``icdc experiment --resume --jobs 1 --methods <its group>`` on the same run directory,
+their logs in ``RUN_DIR/logs/job<k>.log``; when every worker has ended, this process assembles the report
+from the cached stages (a method a worker did not finish is listed as pending, and ``--resume`` continues).
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from icdc_ros.experiment.config import METHODS
+from icdc_ros.experiment.orchestrate import BENCHMARKS
+from icdc_ros.utils import logger
+
+# Relative cost of a method, for balancing the groups (measured on the sample: a benchmark of one seed
+# ≈ a third of a training run; the default's seeds share one feature extraction; iCDC also renders depth)
+_COST_TRAINED, _COST_DEFAULT, _COST_RENDER = 3.0, 1.0, 1.0
+
+
+def method_cost(method: str, seeds: int) -> float:
+    m = METHODS[method]
+    if m.source is None:
+        return _COST_DEFAULT + 0.3 * (seeds - 1)
+    return _COST_TRAINED * seeds + (_COST_RENDER if m.source == "icdc" else 0.0)
+
+
+def partition(methods: list[str], jobs: int, seeds: int) -> list[list[str]]:
+    """``methods`` in ≤ ``jobs`` groups of near-equal cost (longest first, each to the lightest group); each
+    group keeps the methods in their given order. No group is empty."""
+    jobs = max(1, min(jobs, len(methods)))
+    groups: list[list[str]] = [[] for _ in range(jobs)]
+    load = [0.0] * jobs
+    for m in sorted(methods, key=lambda m: -method_cost(m, seeds)):
+        k = min(range(jobs), key=lambda i: (load[i], i))
+        groups[k].append(m)
+        load[k] += method_cost(m, seeds)
+    order = {m: i for i, m in enumerate(methods)}
+    return [sorted(g, key=order.__getitem__) for g in groups if g]
+
+
+def worker_argv(args, methods: list[str], threads: int) -> list[str]:
+    """The ``icdc experiment`` command line of one worker: the parent's settings, its methods, one job."""
+    argv = [sys.executable, "-m", "icdc_ros", "experiment", "--bags", *map(str, args.bags), "--out", str(args.out),
+            "--methods", *methods, "--seeds", str(args.seeds), "--resume", "--jobs", "1", "--threads", str(threads)]
+    for flag, value in (("--test-place", args.test_place), ("--r2d2-weights", args.r2d2_weights), ("--nerf", args.nerf),
+                        ("--batch", args.batch), ("--crop", args.crop)):
+        if value is not None:
+            argv += [flag, str(value)]
+    for flag, value in (("--nerf-minutes", args.nerf_minutes), ("--nerf-config", args.nerf_config),
+                        ("--render-scale", args.render_scale), ("--r2d2-steps", args.r2d2_steps),
+                        ("--silk-steps", args.silk_steps), ("--lr", args.lr), ("--sampler", args.sampler),
+                        ("--poses", args.poses), ("--max-keypoints", args.max_keypoints),
+                        ("--keypoint-rule", args.keypoint_rule), ("--r2d2-options", args.r2d2_options),
+                        ("--bench-poses", args.bench_poses)):
+        argv += [flag, str(value)]
+    return argv
+
+
+def units_done(run_dir: Path, methods: list[str], seeds: int) -> int:
+    """(method, seed) runs whose last benchmark is written."""
+    return sum((run_dir / "bench" / m / f"seed{s}" / BENCHMARKS[-1] / "results.json").is_file()
+               for m in methods for s in range(seeds))
+
+
+def run_workers(args, groups: list[list[str]], run_dir: Path, poll_s: float = 10.0) -> list[int]:
+    """Start one worker per group, show progress over every (method, seed) run, wait for all; returns
+    their exit codes. An interrupt (or any error here) terminates every worker before it propagates."""
+    from tqdm import tqdm
+
+    threads = int(args.threads) if args.threads else max(1, (os.cpu_count() or 1) // len(groups))
+    logs = run_dir / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads), ICDC_TORCH_THREADS=str(threads), PYTHONUNBUFFERED="1")
+    procs: list[subprocess.Popen] = []
+    files = []
+    methods = [m for g in groups for m in g]
+    try:
+        for k, group in enumerate(groups):
+            f = open(logs / f"job{k}.log", "ab")
+            files.append(f)
+            procs.append(subprocess.Popen(worker_argv(args, group, threads), stdout=f, stderr=subprocess.STDOUT,
+                                          env=env, start_new_session=True))
+            logger.info("experiment job %d (pid %d, %d thread(s)): %s → %s", k, procs[-1].pid, threads,
+                        " ".join(group), logs / f"job{k}.log")
+        with tqdm(total=len(methods) * args.seeds, desc="experiment runs", unit="run",
+                  initial=units_done(run_dir, methods, args.seeds)) as bar:
+            while any(p.poll() is None for p in procs):
+                time.sleep(poll_s)
+                bar.update(units_done(run_dir, methods, args.seeds) - bar.n)
+            bar.update(units_done(run_dir, methods, args.seeds) - bar.n)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        for f in files:
+            f.close()
+    codes = [p.returncode for p in procs]
+    for k, (group, rc) in enumerate(zip(groups, codes)):
+        if rc:
+            logger.error("experiment job %d (%s) exited %d: see %s", k, " ".join(group), rc, logs / f"job{k}.log")
+    return codes

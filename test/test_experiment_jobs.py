@@ -1,0 +1,106 @@
+"""``icdc experiment --jobs N``: the methods split over worker processes sharing one run directory."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from icdc_ros.experiment.jobs import method_cost, partition
+
+
+def test_partition_balances_and_keeps_every_method_once():
+    methods = ["r2d2_default", "r2d2_homography", "r2d2_sparse", "r2d2_icdc", "r2d2_oracle"]
+    groups = partition(methods, 2, 3)
+    assert len(groups) == 2 and sorted(m for g in groups for m in g) == sorted(methods)
+    loads = [sum(method_cost(m, 3) for m in g) for g in groups]
+    assert max(loads) - min(loads) <= max(method_cost(m, 3) for m in methods)
+    # each group keeps the given order; the heaviest method (iCDC renders depth too) never shares with all others
+    for g in groups:
+        assert g == [m for m in methods if m in g]
+    assert method_cost("r2d2_icdc", 3) > method_cost("r2d2_oracle", 3) > method_cost("r2d2_default", 3)
+    # more jobs than methods: one method a job, no empty group
+    assert sorted(map(tuple, partition(["r2d2_default", "r2d2_icdc"], 8, 1))) == [("r2d2_default",), ("r2d2_icdc",)]
+    assert partition(methods, 1, 3) == [methods]
+
+
+def test_jobs_refused_below_one(synth_split_dir, tmp_path):
+    from icdc_ros.cli import main
+
+    assert main(["experiment", "--bags", str(synth_split_dir / "bags"), "--out", str(tmp_path / "e"),
+                 "--methods", "r2d2_default", "--jobs", "0"]) == 2
+
+
+def test_assembling_lists_unfinished_methods_as_pending(synth_split_dir, tmp_path):
+    """The --jobs parent computes nothing itself: a method whose benchmarks are missing stays pending."""
+    from icdc_ros.data.player import find_bags
+    from icdc_ros.experiment import Experiment, ExperimentConfig
+
+    bags, _ = find_bags([synth_split_dir / "bags"])
+    exp = Experiment(bags, tmp_path / "run", ExperimentConfig(methods=("silk_homography",), seeds=1))
+    assert not exp.finished("silk_homography")
+    rep = exp.run(only_finished=True)
+    assert not rep["complete"] and "pending" in rep["methods"]["silk_homography"]["unavailable"]
+    assert not (tmp_path / "run" / "train").exists()  # nothing was trained
+
+
+@pytest.mark.timeout(600)
+def test_two_jobs_end_to_end(synth_split_dir, r2d2_weights, tmp_path):
+    """Two workers (one method each) on one run directory: both ran (their own logs and stage times), the
+    parent's report is complete and every number is its worker's benchmark file."""
+    from icdc_ros.cli import main
+
+    out = tmp_path / "exp"
+    methods = ["r2d2_default", "r2d2_homography"]
+    argv = ["experiment", "--bags", str(synth_split_dir / "bags"), "--out", str(out), "--methods", *methods,
+            "--seeds", "1", "--r2d2-steps", "1", "--r2d2-weights", str(r2d2_weights),
+            "--r2d2-options", '{"min_size": 32}', "--max-keypoints", "256", "--jobs", "2", "--threads", "1"]
+    assert main(argv) == 0
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["complete"] and rep["config"]["jobs"] == 2
+    for k in (0, 1):
+        assert "experiment:" in (out / "logs" / f"job{k}.log").read_text()
+    timings = [json.loads(f.read_text()) for f in (out / "timings").glob("*.json")]  # one file per process
+    assert len(timings) >= 2 and sum("train_s" in t for t in timings) == 1  # the homography worker trained
+    assert set(rep["timings_s"]) >= {"train_s", "benchmark_s", "correspondences_s"}
+    for m in methods:
+        res = json.loads((out / "bench" / m / "seed0" / "relative" / "results.json").read_text())
+        got = rep["methods"][m]["relative"]["cross"]["auc20"]["mean"]
+        assert got == pytest.approx(100 * res["table2"]["cross"]["auc"]["20"])
+        assert np.isfinite(got)
+    assert (out / "train" / "r2d2_homography" / "seed0" / "done.json").is_file()
+    assert rep["methods"]["r2d2_homography"]["training"]["steps"] == 1
+    # --report-only rewrites the report from the finished stages, computing nothing
+    mtime = (out / "bench" / "r2d2_homography" / "seed0" / "relative" / "results.json").stat().st_mtime
+    assert main(argv + ["--report-only"]) == 0
+    again = json.loads((out / "report.json").read_text())
+    assert again["complete"] and again["methods"]["r2d2_homography"]["relative"] == \
+        rep["methods"]["r2d2_homography"]["relative"]
+    assert (out / "bench" / "r2d2_homography" / "seed0" / "relative" / "results.json").stat().st_mtime == mtime
+    assert main(argv[:argv.index("--out") + 1] + [str(tmp_path / "nothing")] + argv[argv.index("--out") + 2:]
+                + ["--report-only"]) == 2
+
+
+def test_worker_argv_carries_every_setting():
+    """A worker parses to the parent's settings (the run's protocol), with its own methods, one job and
+    --resume: a setting lost on the way would split one run directory between two protocols."""
+    import argparse
+
+    from icdc_ros.experiment.cli import add_arguments
+    from icdc_ros.experiment.jobs import worker_argv
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    parent = p.parse_args(["--bags", "a", "b", "--out", "run", "--methods", "r2d2_default", "r2d2_icdc", "--seeds", "2",
+                           "--test-place", "P9", "--r2d2-weights", "w.pt", "--nerf", "n", "--nerf-minutes", "0.5",
+                           "--nerf-config", '{"x": 1}', "--render-scale", "0.125", "--r2d2-steps", "7",
+                           "--silk-steps", "8", "--batch", "3", "--crop", "96", "--lr", "0.001", "--sampler", "ours",
+                           "--poses", "bag", "--max-keypoints", "300", "--keypoint-rule", "thresholds",
+                           "--r2d2-options", '{"min_size": 32}', "--bench-poses", "map", "--jobs", "2"])
+    argv = worker_argv(parent, ["r2d2_icdc"], 1)
+    assert argv[1:4] == ["-m", "icdc_ros", "experiment"]
+    worker = p.parse_args(argv[4:])
+    own = {"methods", "jobs", "threads", "resume"}
+    assert {k: v for k, v in vars(worker).items() if k not in own} == \
+        {k: v for k, v in vars(parent).items() if k not in own}
+    assert worker.methods == ["r2d2_icdc"] and worker.jobs == 1 and worker.threads == 1 and worker.resume
