@@ -1,8 +1,8 @@
 """``icdc experiment --jobs N``: the methods split over N worker processes that share the run directory.
 
-On a small CPU, N one-thread processes do more work per second than one process with N threads (R2D2
-on the 400×200 sample, AMD EPYC 2 cores: 3.8 s per image on one thread, 2.6 s on two — two workers
-extract 2 images per 3.8 s, one process 1 per 2.6 s; bench/experiment/README.md). Every stage of the
+On a small CPU, N one-thread processes do more work per second than one process with N threads (AMD
+EPYC, 2 cores: about 1.1× on R2D2 extraction and 1.3× on training, side by side; docs/experiment_protocol.md
+"Running it on a small CPU"). Every stage of the
 experiment is already a file of its own (``orchestrate.Experiment``), so workers only have to own
 disjoint stages:
 
