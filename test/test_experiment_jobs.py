@@ -53,7 +53,7 @@ def test_two_jobs_end_to_end(synth_split_dir, r2d2_weights, tmp_path):
     out = tmp_path / "exp"
     methods = ["r2d2_default", "r2d2_homography"]
     argv = ["experiment", "--bags", str(synth_split_dir / "bags"), "--out", str(out), "--methods", *methods,
-            "--seeds", "1", "--r2d2-steps", "1", "--r2d2-weights", str(r2d2_weights),
+            "--seeds", "2", "--r2d2-steps", "1", "--r2d2-weights", str(r2d2_weights),
             "--r2d2-options", '{"min_size": 32}', "--max-keypoints", "256", "--jobs", "2", "--threads", "1"]
     assert main(argv) == 0
     rep = json.loads((out / "report.json").read_text())
@@ -64,10 +64,10 @@ def test_two_jobs_end_to_end(synth_split_dir, r2d2_weights, tmp_path):
     assert len(timings) >= 2 and sum("train_s" in t for t in timings) == 1  # the homography worker trained
     assert set(rep["timings_s"]) >= {"train_s", "benchmark_s", "correspondences_s"}
     for m in methods:
-        res = json.loads((out / "bench" / m / "seed0" / "relative" / "results.json").read_text())
+        per_seed = [100 * json.loads((out / "bench" / m / f"seed{s}" / "relative" / "results.json").read_text())
+                    ["table2"]["cross"]["auc"]["20"] for s in (0, 1)]
         got = rep["methods"][m]["relative"]["cross"]["auc20"]["mean"]
-        assert got == pytest.approx(100 * res["table2"]["cross"]["auc"]["20"])
-        assert np.isfinite(got)
+        assert got == pytest.approx(np.mean(per_seed)) and np.isfinite(got)
     assert (out / "train" / "r2d2_homography" / "seed0" / "done.json").is_file()
     assert rep["methods"]["r2d2_homography"]["training"]["steps"] == 1
     # --report-only rewrites the report from the finished stages, computing nothing
@@ -79,6 +79,16 @@ def test_two_jobs_end_to_end(synth_split_dir, r2d2_weights, tmp_path):
     assert (out / "bench" / "r2d2_homography" / "seed0" / "relative" / "results.json").stat().st_mtime == mtime
     assert main(argv[:argv.index("--out") + 1] + [str(tmp_path / "nothing")] + argv[argv.index("--out") + 2:]
                 + ["--report-only"]) == 2
+    # a run in progress: a method is reported over its finished seeds, and the report says it is incomplete
+    (out / "bench" / "r2d2_homography" / "seed1" / "absolute_global" / "results.json").unlink()
+    assert main(argv + ["--report-only"]) == 0
+    part = json.loads((out / "report.json").read_text())
+    assert not part["complete"] and part["partial"] == {"r2d2_homography": "1 of 2 seeds (0)"}
+    h = part["methods"]["r2d2_homography"]
+    assert len(h["seeds"]) == 1 and h["seeds_done"] == "1 of 2 seeds (0)"
+    assert h["relative"]["cross"]["auc20"]["mean"] == pytest.approx(rep["methods"]["r2d2_homography"]["seeds"][0]
+                                                                   ["relative"]["cross"]["auc20"])
+    assert "Incomplete run" in (out / "report.md").read_text() and len(part["methods"]["r2d2_default"]["seeds"]) == 2
 
 
 def test_worker_argv_carries_every_setting():

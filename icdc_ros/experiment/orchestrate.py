@@ -292,39 +292,47 @@ class Experiment:
         if self.bench_poses != "truth":
             self.map_dir(self.test_place)
 
+    def finished_seeds(self, method: str) -> list[int]:
+        """The seeds of ``method`` whose benchmarks are all written (their report needs no work)."""
+        return [s for s in range(self.cfg.seeds)
+                if all((self.run_dir / "bench" / method / f"seed{s}" / k / "results.json").is_file() for k in BENCHMARKS)]
+
     def finished(self, method: str) -> bool:
-        """Whether every seed of ``method`` has all its benchmarks written (then its report needs no work)."""
-        return all((self.run_dir / "bench" / method / f"seed{s}" / k / "results.json").is_file()
-                   for s in range(self.cfg.seeds) for k in BENCHMARKS)
+        return len(self.finished_seeds(method)) == self.cfg.seeds
 
     def run(self, only_finished: bool = False, t0: float | None = None) -> dict:
         """Every method × seed; the report is rewritten after each method (pending ones are listed), so an
         interrupted run still has a valid report of what finished, and ``--resume`` completes it. With
-        ``only_finished`` (the ``--jobs`` parent assembling its workers' stages) nothing is computed: a
-        method with a stage missing is listed as pending. ``t0``: when this invocation began (its
+        ``only_finished`` (the ``--jobs`` parent assembling its workers' stages, ``--report-only``) nothing is
+        computed: a method is reported over its finished seeds (``seeds_done`` says how many of how many when
+        not all) and listed as pending when none has finished. ``t0``: when this invocation began (its
         ``elapsed_s``; default now)."""
         t0 = time.time() if t0 is None else t0
         done: dict[str, dict] = {}
         order = sorted(self.methods, key=lambda m: METHODS[m].source == "icdc")  # NeRF-depth methods last
         report = {}
+        partial: dict[str, str] = {}
         for method in order:
-            if only_finished and not self.finished(method):
+            seeds = self.finished_seeds(method) if only_finished else list(range(self.cfg.seeds))
+            if not seeds:
                 continue
             runs = []
-            for seed in range(self.cfg.seeds):
+            for seed in seeds:
                 logger.info("experiment: %s seed %d", method, seed)
                 runs.append(self.evaluate(method, seed))
             done[method] = {"note": METHODS[method].note, "family": METHODS[method].family,
                             "source": METHODS[method].source, "seeds": runs, **mean_spread(runs)}
+            if len(seeds) < self.cfg.seeds:
+                done[method]["seeds_done"] = partial[method] = f"{len(seeds)} of {self.cfg.seeds} seeds ({', '.join(map(str, seeds))})"
             trained = self.run_dir / "train" / method / "seed0" / "done.json"
             if METHODS[method].source is not None and trained.is_file():
                 done[method]["training"] = json.loads(trained.read_text()).get("training")
-            report = self.report(done, [m for m in order if m not in done], t0)
+            report = self.report(done, [m for m in order if m not in done], t0, partial)
         if not order or len(done) < len(order):  # nothing could run (e.g. no weights) / some are pending
-            report = self.report(done, [m for m in order if m not in done], t0)
+            report = self.report(done, [m for m in order if m not in done], t0, partial)
         return report
 
-    def report(self, done: dict[str, dict], pending: list[str], t0: float) -> dict:
+    def report(self, done: dict[str, dict], pending: list[str], t0: float, partial: dict | None = None) -> dict:
         per_method = {m: dict(done[m]) for m in METHODS if m in done}  # the paper's order
         assign_gap_reductions(per_method)
         for method in pending:
@@ -337,7 +345,7 @@ class Experiment:
             "machine": f"{cpu_model()}, torch {_torch_version()}", "config": asdict(self.cfg) | {"methods": list(self.cfg.methods)},
             "places": {p: [str(b) for b in bs] for p, bs in self.places.items()}, "train_places": self.train_places,
             "test_place": self.test_place, "bench_poses": self.bench_poses, "r2d2_weights": str(self.weights),
-            "complete": not pending, "methods": per_method,
+            "complete": not pending and not partial, "partial": dict(partial or {}), "methods": per_method,
             "timings_s": {k: round(v, 1) for k, v in self.timings.items()}, "datasets": self._dataset_reports(),
         }
         report["elapsed_s"] = round(time.time() - t0, 1)  # this invocation; timings_s: every stage, all invocations
