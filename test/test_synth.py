@@ -294,6 +294,10 @@ def test_cli_synth_makes_bags(tmp_path, synth_test_dir):
         assert stored[f"/{b.name}/ground_truth/depth"] == bagio.IMAGE  # truth depth stays raw 32FC1
         raw = synth_test_dir / "bags" / "P1" / b.name
         assert "icdc.image_format" not in bag_metadata(raw)
+        # the source names the generator's command, not the temporary directory it wrote in: bags (and their
+        # digest, the NeRF blocks' provenance) do not depend on where they were generated
+        assert bag_metadata(b)["icdc.source"] == bag_metadata(raw)["icdc.source"] == \
+            f"icdc synth --preset test --seed 0: recordings/P1/{b.name}"
         assert bagio.bag_topics(b) == bagio.bag_topics(raw)
         got = [(m.topic, m.msgtype, m.stamp_ns, m.data) for m in bagio.iter_bag(b)]
         want = [(m.topic, m.msgtype, m.stamp_ns, m.data) for m in bagio.iter_bag(raw)]

@@ -16,7 +16,8 @@ With ``compressed`` ('png' or 'jpeg'; ``--compressed``) the camera images go to
 metadata then names the codec in ``icdc.image_format``.
 
 Bag metadata ``custom_data``: ``icdc.trajectory``, ``icdc.domain`` (JSON), ``icdc.source`` (the
-recording path), ``icdc.frame_count``, ``icdc.anchor_count`` and ``icdc.anchor_stamps`` — the JSON
+recording path, or what the caller names: the synthetic generator its command, so that its bags do not
+depend on where they were written), ``icdc.frame_count``, ``icdc.anchor_count`` and ``icdc.anchor_stamps`` — the JSON
 list of the stamps (ns) whose ``camera/pose`` is a GNSS anchor; every other pose was placed from
 VIO (``anchor_stamps()`` reads it back). Anchors are the minority (about a quarter of 4Seasons
 frames), and the list lives next to the domain labels, where ``ros2 bag info``-style tools and
@@ -146,7 +147,7 @@ def _read_depth(path: Path, expect_wh: tuple[int, int]) -> np.ndarray:
 
 def import_recording(recording_dir: Path, calibration_dir: Path, out_bag: Path, name: str | None = None,
                      overwrite: bool = False, domain: dict | None = None, compressed: str | None = None,
-                     jpeg_quality: int = DEFAULT_JPEG_QUALITY) -> Path:
+                     jpeg_quality: int = DEFAULT_JPEG_QUALITY, source: str | None = None) -> Path:
     """Import one recording into the bag directory ``out_bag``; returns it.
 
     ``domain`` updates the labels (``domain.json`` for synthetic recordings, else derived from the
@@ -169,7 +170,7 @@ def import_recording(recording_dir: Path, calibration_dir: Path, out_bag: Path, 
     metadata = {
         "icdc.trajectory": traj,
         "icdc.domain": json.dumps(rec.domain, sort_keys=True),
-        "icdc.source": str(recording_dir.resolve()),
+        "icdc.source": source or str(recording_dir.resolve()),
         "icdc.frame_count": str(len(rec)),
         "icdc.anchor_count": str(len(anchors)),
         "icdc.anchor_stamps": json.dumps(anchors),

@@ -187,7 +187,8 @@ def generate(out: Path, preset: Preset, seed: int = 0, overwrite: bool = False, 
                             tr.drive.distance_m, len(tr.gnss_idx))
                 if import_recording is not None:
                     import_recording(rec, calib, tmp / "bags" / spec.name / tr.name, name=tr.name, domain=tr.labels,
-                                     **codec)
+                                     source=f"icdc synth --preset {preset.name} --seed {seed}: "
+                                            f"recordings/{spec.name}/{tr.name}", **codec)
     logger.info("wrote %s in %.1f s", out, time.perf_counter() - t0)
     return out
 
