@@ -141,6 +141,19 @@ def test_experiment_end_to_end(synth_split_dir, r2d2_weights, tmp_path, one_torc
     assert main(argv) == 2
 
 
+def test_default_methods_are_the_r2d2_family():
+    """SiLK methods run only when asked (--methods): the default set is the R2D2 family, default first."""
+    import argparse
+
+    from icdc_ros.experiment import DEFAULT_METHODS, ExperimentConfig, add_arguments
+
+    assert DEFAULT_METHODS == ("r2d2_default", "r2d2_homography", "r2d2_sparse", "r2d2_icdc", "r2d2_oracle")
+    assert ExperimentConfig().methods == DEFAULT_METHODS
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    assert tuple(p.parse_args(["--bags", "b", "--out", "o"]).methods) == DEFAULT_METHODS
+
+
 def test_methods_table_is_complete():
     assert set(METHODS) == {"r2d2_default", "r2d2_homography", "r2d2_sparse", "r2d2_icdc", "r2d2_oracle",
                             "silk_homography", "silk_icdc"}

@@ -31,14 +31,14 @@ Modules: ``config`` (the methods and ExperimentConfig), ``orchestrate`` (the sta
 ``report`` (summaries, tables, report.json / report.md), ``plots`` (figures), ``cli`` (the verb).
 """
 from icdc_ros.experiment.cli import add_arguments, run
-from icdc_ros.experiment.config import FAMILY_DEFAULT, METHODS, UNAVAILABLE, ExperimentConfig, Method
+from icdc_ros.experiment.config import DEFAULT_METHODS, FAMILY_DEFAULT, METHODS, UNAVAILABLE, ExperimentConfig, Method
 from icdc_ros.experiment.orchestrate import Experiment, evaluate_method, has_truth, places_of
 from icdc_ros.experiment.plots import plot_dataset_pair, plot_run_cdf
 from icdc_ros.experiment.report import (assign_gap_reductions, gap_reduction, mean_spread, methods_tables,
                                         report_markdown, summarize_absolute, summarize_relative, write_report,
                                         write_report_files)
 
-__all__ = ["METHODS", "Method", "FAMILY_DEFAULT", "UNAVAILABLE", "ExperimentConfig", "Experiment", "evaluate_method",
+__all__ = ["METHODS", "DEFAULT_METHODS", "Method", "FAMILY_DEFAULT", "UNAVAILABLE", "ExperimentConfig", "Experiment", "evaluate_method",
            "places_of", "has_truth", "gap_reduction", "assign_gap_reductions", "methods_tables", "mean_spread",
            "summarize_relative", "summarize_absolute", "report_markdown", "write_report", "write_report_files",
            "plot_dataset_pair", "plot_run_cdf", "run", "add_arguments"]

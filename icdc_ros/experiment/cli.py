@@ -18,7 +18,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     d = ExperimentConfig()
     p.add_argument("--bags", nargs="+", type=Path, required=True, help="bag folders (every bag below them)")
     p.add_argument("--out", type=Path, required=True, help="run directory")
-    p.add_argument("--methods", nargs="+", default=list(d.methods), help=f"of {', '.join(METHODS)}")
+    p.add_argument("--methods", nargs="+", default=list(d.methods), help=f"of {', '.join(METHODS)} (default: the R2D2 family)")
     p.add_argument("--seeds", type=int, default=d.seeds)
     p.add_argument("--test-place", default=None, help="held-out place (default: the last one)")
     p.add_argument("--r2d2-weights", default=None, help=WEIGHTS_HELP)

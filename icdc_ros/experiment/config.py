@@ -23,12 +23,15 @@ METHODS: dict[str, Method] = {
     "silk_homography": Method("silk", "homography", "SiLK from scratch on random homographies"),
     "silk_icdc": Method("silk", "icdc", "SiLK from scratch on iCDC correspondences"),
 }
+# The default method set: the R2D2 family (SiLK trains from scratch, which the CPU budget cannot show; its
+# methods run when asked with --methods)
+DEFAULT_METHODS = tuple(m for m, v in METHODS.items() if v.family == "r2d2")
 UNAVAILABLE = {"superpoint": "SuperPoint (the paper's lower bound): no weights reachable offline"}
 
 
 @dataclass
 class ExperimentConfig:
-    methods: tuple[str, ...] = tuple(METHODS)
+    methods: tuple[str, ...] = DEFAULT_METHODS
     seeds: int = 3
     test_place: str | None = None          # default: the last place in sorted order
     r2d2_weights: str | None = None        # default: registry.R2D2_DEFAULT_WEIGHTS
