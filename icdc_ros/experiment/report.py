@@ -404,7 +404,7 @@ def report_markdown(report: dict) -> str:
              f"{report['config']['seeds']} seed(s), mean ± std over seeds; benchmark poses: {report['bench_poses']}.", ""]
     if report.get("partial") or not report.get("complete", True):
         lines += ["**Incomplete run** (the report of the stages finished so far; `--resume` completes it): "
-                  + "; ".join([f"{m} over {k} seeds" for m, k in report.get("partial", {}).items()]
+                  + "; ".join([f"{m} over {k}" for m, k in report.get("partial", {}).items()]
                               + [f"{m} pending" for m, r in report["methods"].items()
                                  if str(r.get("unavailable", "")).startswith("pending")]) + ".", ""]
     lines += methods_tables(report["methods"])
