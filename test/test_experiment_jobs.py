@@ -38,9 +38,12 @@ def test_assembling_lists_unfinished_methods_as_pending(synth_split_dir, tmp_pat
 
     bags, _ = find_bags([synth_split_dir / "bags"])
     exp = Experiment(bags, tmp_path / "run", ExperimentConfig(methods=("silk_homography",), seeds=1))
-    assert not exp.finished("silk_homography")
+    from icdc_ros.experiment.orchestrate import finished_seeds
+
+    assert finished_seeds(tmp_path / "run", "silk_homography", 1) == []
     rep = exp.run(only_finished=True)
     assert not rep["complete"] and "pending" in rep["methods"]["silk_homography"]["unavailable"]
+    assert rep["pending"] == ["silk_homography"] and "silk_homography pending" in (tmp_path / "run" / "report.md").read_text()
     assert not (tmp_path / "run" / "train").exists()  # nothing was trained
 
 

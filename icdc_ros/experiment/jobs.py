@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 from icdc_ros.experiment.config import METHODS
-from icdc_ros.experiment.orchestrate import BENCHMARKS
+from icdc_ros.experiment.orchestrate import finished_seeds
 from icdc_ros.utils import logger
 
 # Relative cost of a method, for balancing the groups (measured on the sample: a benchmark of one seed
@@ -54,27 +54,30 @@ def partition(methods: list[str], jobs: int, seeds: int) -> list[list[str]]:
 
 
 def worker_argv(args, methods: list[str], threads: int) -> list[str]:
-    """The ``icdc experiment`` command line of one worker: the parent's settings, its methods, one job."""
-    argv = [sys.executable, "-m", "icdc_ros", "experiment", "--bags", *map(str, args.bags), "--out", str(args.out),
-            "--methods", *methods, "--seeds", str(args.seeds), "--resume", "--jobs", "1", "--threads", str(threads)]
-    for flag, value in (("--test-place", args.test_place), ("--r2d2-weights", args.r2d2_weights), ("--nerf", args.nerf),
-                        ("--batch", args.batch), ("--crop", args.crop)):
-        if value is not None:
-            argv += [flag, str(value)]
-    for flag, value in (("--nerf-minutes", args.nerf_minutes), ("--nerf-config", args.nerf_config),
-                        ("--render-scale", args.render_scale), ("--r2d2-steps", args.r2d2_steps),
-                        ("--silk-steps", args.silk_steps), ("--lr", args.lr), ("--sampler", args.sampler),
-                        ("--poses", args.poses), ("--max-keypoints", args.max_keypoints),
-                        ("--keypoint-rule", args.keypoint_rule), ("--r2d2-options", args.r2d2_options),
-                        ("--bench-poses", args.bench_poses)):
-        argv += [flag, str(value)]
+    """The ``icdc experiment`` command line of one worker: every option of the parent's (read off the verb's
+    own parser, so none can be forgotten), with its methods, one job, ``--resume`` and ``threads``."""
+    import argparse
+
+    from icdc_ros.experiment.cli import add_arguments
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    own = {"methods": methods, "jobs": 1, "threads": threads, "resume": True, "report_only": False, "overwrite": False}
+    argv = [sys.executable, "-m", "icdc_ros", "experiment"]
+    for action in parser._actions:
+        if not action.option_strings or action.dest == "help":
+            continue
+        value = own.get(action.dest, getattr(args, action.dest))
+        if isinstance(action, argparse._StoreTrueAction):
+            argv += [action.option_strings[0]] if value else []
+        elif value is not None:
+            argv += [action.option_strings[0], *map(str, value if isinstance(value, list) else [value])]
     return argv
 
 
 def units_done(run_dir: Path, methods: list[str], seeds: int) -> int:
-    """(method, seed) runs whose last benchmark is written."""
-    return sum((run_dir / "bench" / m / f"seed{s}" / BENCHMARKS[-1] / "results.json").is_file()
-               for m in methods for s in range(seeds))
+    """(method, seed) runs whose benchmarks are all written."""
+    return sum(len(finished_seeds(run_dir, m, seeds)) for m in methods)
 
 
 def run_workers(args, groups: list[list[str]], run_dir: Path, poll_s: float = 10.0) -> list[int]:

@@ -20,6 +20,12 @@ from icdc_ros.utils import OUTPUT_MARKER, InputError, atomic_path, atomic_write_
 BENCHMARKS = ("relative", "absolute", "absolute_global")  # each run's benchmarks, bench/<method>/seed<k>/<kind>/
 
 
+def finished_seeds(run_dir: Path, method: str, seeds: int) -> list[int]:
+    """The seeds of ``method`` in ``run_dir`` whose benchmarks are all written (their report needs no work)."""
+    return [s for s in range(seeds)
+            if all((Path(run_dir) / "bench" / method / f"seed{s}" / k / "results.json").is_file() for k in BENCHMARKS)]
+
+
 def places_of(bags: list[Path]) -> dict[str, list[Path]]:
     """Place → its trajectory bags (the bag's domain label ``place``, else its parent folder's name)."""
     out: dict[str, list[Path]] = {}
@@ -292,14 +298,6 @@ class Experiment:
         if self.bench_poses != "truth":
             self.map_dir(self.test_place)
 
-    def finished_seeds(self, method: str) -> list[int]:
-        """The seeds of ``method`` whose benchmarks are all written (their report needs no work)."""
-        return [s for s in range(self.cfg.seeds)
-                if all((self.run_dir / "bench" / method / f"seed{s}" / k / "results.json").is_file() for k in BENCHMARKS)]
-
-    def finished(self, method: str) -> bool:
-        return len(self.finished_seeds(method)) == self.cfg.seeds
-
     def run(self, only_finished: bool = False, t0: float | None = None) -> dict:
         """Every method × seed; the report is rewritten after each method (pending ones are listed), so an
         interrupted run still has a valid report of what finished, and ``--resume`` completes it. With
@@ -313,7 +311,7 @@ class Experiment:
         report = {}
         partial: dict[str, str] = {}
         for method in order:
-            seeds = self.finished_seeds(method) if only_finished else list(range(self.cfg.seeds))
+            seeds = finished_seeds(self.run_dir, method, self.cfg.seeds) if only_finished else list(range(self.cfg.seeds))
             if not seeds:
                 continue
             runs = []
@@ -328,8 +326,8 @@ class Experiment:
             if METHODS[method].source is not None and trained.is_file():
                 done[method]["training"] = json.loads(trained.read_text()).get("training")
             report = self.report(done, [m for m in order if m not in done], t0, partial)
-        if not order or len(done) < len(order):  # nothing could run (e.g. no weights) / some are pending
-            report = self.report(done, [m for m in order if m not in done], t0, partial)
+        if not done:  # nothing ran (e.g. no weights, or no seed finished yet): the report still says why
+            report = self.report(done, list(order), t0, partial)
         return report
 
     def report(self, done: dict[str, dict], pending: list[str], t0: float, partial: dict | None = None) -> dict:
@@ -345,7 +343,8 @@ class Experiment:
             "machine": f"{cpu_model()}, torch {_torch_version()}", "config": asdict(self.cfg) | {"methods": list(self.cfg.methods)},
             "places": {p: [str(b) for b in bs] for p, bs in self.places.items()}, "train_places": self.train_places,
             "test_place": self.test_place, "bench_poses": self.bench_poses, "r2d2_weights": str(self.weights),
-            "complete": not pending and not partial, "partial": dict(partial or {}), "methods": per_method,
+            "complete": not pending and not partial, "partial": dict(partial or {}), "pending": list(pending),
+            "methods": per_method,
             "timings_s": {k: round(v, 1) for k, v in self.timings.items()}, "datasets": self._dataset_reports(),
         }
         report["elapsed_s"] = round(time.time() - t0, 1)  # this invocation; timings_s: every stage, all invocations

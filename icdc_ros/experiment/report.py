@@ -402,11 +402,10 @@ def report_markdown(report: dict) -> str:
              f"Run {report['started_utc']} on {report['machine']}, {report['stages_s']:.0f} s of stages "
              f"(this invocation {report['elapsed_s']:.0f} s); "
              f"{report['config']['seeds']} seed(s), mean ± std over seeds; benchmark poses: {report['bench_poses']}.", ""]
-    if report.get("partial") or not report.get("complete", True):
+    if not report.get("complete", True):
         lines += ["**Incomplete run** (the report of the stages finished so far; `--resume` completes it): "
                   + "; ".join([f"{m} over {k}" for m, k in report.get("partial", {}).items()]
-                              + [f"{m} pending" for m, r in report["methods"].items()
-                                 if str(r.get("unavailable", "")).startswith("pending")]) + ".", ""]
+                              + [f"{m} pending" for m in report.get("pending", [])]) + ".", ""]
     lines += methods_tables(report["methods"])
     pairs = next((_mean(r["relative"]["cross"]["pairs"]) for r in _ran(report["methods"]).values()), 0)
     lines += ["", f"Cross-domain pairs per run: {pairs:.0f}.", "",
