@@ -20,9 +20,18 @@ this records the features the breakdown and the filters need, then reports:
    depth gradient |∇ log d| (per full-resolution px, central differences on the upsampled depth) at p; a
    planarity test at render scale (|∇²(1/d)| · d, ``drop_nonplanar``); a NeRF-depth range at p; a few
    combinations; and, as upper bounds, selections that need the truth.
+3. with ``--agree DIR`` (each training frame rendered by the other trajectories' blocks of its place at the map's
+   poses, ``icdc render-depth --nerf-traj T --out DIR/T``): precision by the agreement of the frame's NeRF depth
+   with the others' at p, and the agreement test (``DenseDepthSource(agree=…)``, ``icdc correspondences
+   --agree depth-by:DIR``) at a few tolerances, on I and J (the library's rule) and on I only.
 
     nice -n 10 .venv/bin/python bench/bench_correspondence_errors.py --max-pairs 0 \\
         --depth .cache/sample_depth .cache/sample_depth_s025 --out bench/sample/correspondence_errors.md
+    for p in P1 P2; do for b in bags/$p/*; do for n in bags/nerf/$p/*; do [ $(basename $n) = $(basename $b) ] || \
+        .venv/bin/icdc render-depth --nerf bags/nerf/$p --bag $b --nerf-traj $(basename $n) --scale 0.125 \
+        --out .cache/sample_depth_by/$(basename $n) --poses .cache/sample_maps/$p/joint --overwrite; done; done; done
+    .venv/bin/python bench/bench_correspondence_errors.py --max-pairs 0 --depth .cache/sample_depth \
+        --agree .cache/sample_depth_by --out bench/sample/correspondence_agreement.md
 
 (``--depth``: one section per pre-rendered depth folder, here render scales 0.125 and 0.25.)
 
@@ -47,7 +56,8 @@ from scipy.ndimage import distance_transform_edt
 from bench_sample_correspondences import TARGET_REL_DENSITY, TARGET_WITHIN_2PX, TRUTH_REL_DEPTH, load_place, \
     match_errors, render_scales, sources
 from icdc_ros.correspondence.dense import dense_correspondences
-from icdc_ros.correspondence.sources import EDGE_RATIO, DenseDepthSource, drop_depth_edges, upsample_depth
+from icdc_ros.correspondence.sources import EDGE_RATIO, DenseDepthSource, FileAgree, agreeing, drop_depth_edges, \
+    upsample_depth
 from icdc_ros.evaluation.correspondence_quality import full_resolution_truth, true_targets
 from icdc_ros.geometry.poses import invert, relative_pose, rotation_angle_deg
 from icdc_ros.nerf.config import threads_from_env
@@ -59,6 +69,17 @@ FULL_RES_RATIOS = (1.02, 1.05, 1.1, 1.2)       # edge ratios on the upsampled Ne
 RENDER_RATIOS = (EDGE_RATIO, 1.5, 2.0)         # on the render-scale depth, as DenseDepthSource applies edge_ratio
 GRADIENTS = (0.005, 0.01, 0.02, 0.05)          # |∇ log d| per full-resolution px
 PLANARITY = (0.1, 0.2, 0.5, 1.0)               # |∇²(1/d)| · d at render scale (0 on any plane)
+# agreement with the other trajectories' NeRFs: (tolerance m, relative tolerance, how many others must agree)
+AGREEMENT = ((0.1, 0.0, 1), (0.15, 0.0, 1), (0.3, 0.0, 1), (0.5, 0.0, 1), (0.15, 0.02, 1), (0.15, 0.05, 1),
+             (0.15, 0.0, 2), (0.3, 0.0, 2))
+
+
+NEAR_M = 2.0   # a shorter pairing distance than the main job's 6 m rule (section 3's pair subset)
+
+
+def agreement_name(tol: float, rel: float, need: int) -> str:
+    return (f"within {tol:g} m" + (f" or {100 * rel:g} % of d" if rel else "")
+            + (" of both others" if need == 2 else " of another NeRF"))
 
 
 def domain(traj: str) -> str:
@@ -132,7 +153,7 @@ class PairFeatures:
         return "intra" if self.traj_i == self.traj_j else "cross"
 
 
-def pair_features(fi, fj, nerf, dense: DenseDepthSource) -> PairFeatures:
+def pair_features(fi, fj, nerf, dense: DenseDepthSource, agree: FileAgree | None = None) -> PairFeatures:
     """Runs the main job's NeRF source on (fi, fj) and records, per kept match, the error against the truth and
     the features of the breakdown and the filters."""
     Di, Dj = full_resolution_truth(fi), full_resolution_truth(fj)
@@ -162,6 +183,18 @@ def pair_features(fi, fj, nerf, dense: DenseDepthSource) -> PairFeatures:
     for limit in PLANARITY:
         up = lambda raw, c, frame: ~np.isfinite(upsample_depth(drop_nonplanar(np.asarray(raw), limit), c, frame.camera))  # noqa: E731
         f[f"planar_{limit:g}"] = up(ri, ci, fi)[yi, xi] | in_bilinear_support(up(rj, cj, fj), m[:, 2:])
+    if agree is not None:   # the others' views of I and J (map poses are the frames' own here: nerf.poses)
+        at = lambda fr: dataclasses.replace(fr, T_w_c=nerf.poses[fr.name])  # noqa: E731
+        oi = [upsample_depth(np.asarray(o), c, fi.camera) for o, c in agree(at(fi))]
+        oj = [upsample_depth(np.asarray(o), c, fj.camera) for o, c in agree(at(fj))]
+        res = np.stack([np.abs(Ui[yi, xi] - o[yi, xi]) for o in oi]) if oi else np.full((1, len(m)), np.nan)
+        f["agree_min"] = np.nan_to_num(np.nanmin(np.where(np.isfinite(res), res, np.inf), axis=0), nan=np.inf)
+        f["agree_others"] = np.full(len(m), len(oi))
+        for tol, rtol, need in AGREEMENT:
+            ai = ~np.isfinite(agreeing(Ui, oi, tol, rtol, need))
+            aj = ~np.isfinite(agreeing(Uj, oj, tol, rtol, need))
+            f[f"agree_i_{tol:g}_{rtol:g}_{need}"] = ai[yi, xi]
+            f[f"agree_{tol:g}_{rtol:g}_{need}"] = ai[yi, xi] | in_bilinear_support(aj, m[:, 2:])
     return PairFeatures(fi.place, fi.traj, fj.traj, fi.camera.width * fi.camera.height, oracle, f,
                         float(np.linalg.norm(rel[:3, 3])), float(rotation_angle_deg(rel[:3, :3])),
                         (len(posed), int((match_errors(posed, truth) <= 2).sum())))
@@ -183,6 +216,17 @@ def filters() -> dict[str, Callable[[dict], np.ndarray]]:
         out[f"\\|∇²(1/d)\\| · d ≤ {limit:g} at render scale"] = lambda f, k=f"planar_{limit:g}": ~f[k]
     for z in (10.0, 20.0):
         out[f"NeRF depth ≤ {z:g} m"] = lambda f, z=z: f["d_nerf"] <= z
+    return out
+
+
+def agreement_filters(i_only: bool = True) -> dict[str, Callable[[dict], np.ndarray]]:
+    """The agreement test (``DenseDepthSource(agree=…)``: on I and J) at each of ``AGREEMENT``; and on I only."""
+    out = {}
+    for tol, rel, need in AGREEMENT:
+        key = f"{tol:g}_{rel:g}_{need}"
+        out[f"agreement {agreement_name(tol, rel, need)} (I and J, `--agree`)"] = lambda f, k=f"agree_{key}": ~f[k]
+        if i_only:
+            out[f"agreement {agreement_name(tol, rel, need)}, I only"] = lambda f, k=f"agree_i_{key}": ~f[k]
     return out
 
 
@@ -403,22 +447,64 @@ def render_edge_stats(items: list, nerf, ratio: float = EDGE_RATIO) -> str:
             f"{100 * t_flagged / max(t_valid, 1):.1f} % of its valid pixels to the same test.")
 
 
-def analyse(places: list, depth_dir: Path, max_pairs: int, check: int) -> tuple[list[str], dict]:
+def agreement_breakdown(feats: list[PairFeatures]) -> list[str]:
+    """Precision by the agreement of the NeRF depth at p with the closest other NeRF's, per pair kind."""
+    out = []
+    for kind in ("cross", "intra"):
+        f = merged([p for p in feats if p.kind == kind])
+        if not f:
+            continue
+        wrong = ~(f["err"] <= 2)
+        lab = bucket(f["agree_min"], [0.1, 0.15, 0.3, 0.5, 1.0],
+                     ["< 0.1", "0.1–0.15", "0.15–0.3", "0.3–0.5", "0.5–1", "≥ 1"], "no other NeRF depth")
+        lab[~np.isfinite(f["agree_min"])] = "no other NeRF depth"
+        out += breakdown(f"{kind} pairs: \\|NeRF − closest other NeRF\\| at p (m)", lab,
+                         ["< 0.1", "0.1–0.15", "0.15–0.3", "0.3–0.5", "0.5–1", "≥ 1", "no other NeRF depth"], wrong) + [""]
+    return out
+
+
+def check_agreement(items: list, places: list, depth_dir: Path, agree: FileAgree, n: int) -> str:
+    """Re-runs the source with the agreement test (the library's rule) on the first ``n`` pairs against the mask."""
+    from icdc_ros.correspondence.sources import FileDepth
+
+    tol, rel, need = AGREEMENT[1]
+    src = sources(places, depth_dir)["NeRF depth"](2.0, 0.15)
+    src.by_place = {p.name: DenseDepthSource("nerf", FileDepth(depth_dir), 2.0, 0.15, agree=agree, agree_m=tol,
+                                             agree_rel=rel, agree_need=need) for p in places}
+    diff, total = 0, 0
+    for (_, fi, fj), feats in items[:n]:
+        a = len(src.correspond(fi, fj).matches), int((~feats.f[f"agree_{tol:g}_{rel:g}_{need}"]).sum())
+        diff, total = diff + abs(a[0] - a[1]), total + a[0]
+    return (f"Check: on the first {n} pairs, re-running the source with the agreement test "
+            f"({agreement_name(tol, rel, need)}) keeps {total} matches, "
+            + ("exactly the mask's count." if diff == 0 else f"the mask {diff} more or fewer."))
+
+
+def analyse(places: list, depth_dir: Path, max_pairs: int, check: int,
+            agree_dir: Path | None = None) -> tuple[list[str], dict]:
     """The report's sections for the NeRF depth in ``depth_dir``; and its headline figures."""
     t0 = time.perf_counter()
+    agree = FileAgree(agree_dir) if agree_dir is not None else None
     scale = ", ".join(f"{x:g}" for x in sorted(render_scales(depth_dir, places)))
     srcs = sources(places, depth_dir)
     nerf = srcs["NeRF depth"](2.0, 0.15)
     chosen = select_pairs(places, max_pairs)
     items = []
     for n, (place, fi, fj) in enumerate(chosen):
-        items.append(((place, fi, fj), pair_features(fi, fj, nerf, nerf.by_place[place])))
+        items.append(((place, fi, fj), pair_features(fi, fj, nerf, nerf.by_place[place], agree)))
         if n % 50 == 0:
             logger.info("scale %s: %d / %d pairs, %.0f s", scale, n + 1, len(chosen), time.perf_counter() - t0)
     note = check_equivalence(items, srcs, places, depth_dir, check) if check else ""
+    if check and agree is not None:
+        note += " " + check_agreement(items, places, depth_dir, agree, check)
     edge_note = render_edge_stats(items, nerf)
     feats = [p for _, p in items]
     rows = filter_rows(feats, {**filters(), **combos(), **truth_selected()})
+    agree_rules = {"none (the generator's output)": filters()["none (the generator's output)"], **agreement_filters()}
+    agree_rows = filter_rows(feats, agree_rules) if agree is not None else []
+    near = [p for p in feats if p.baseline_m <= NEAR_M]   # the pairs a --max-distance-m NEAR_M rule would keep
+    near_rows = filter_rows(near, {k: v for k, v in agree_rules.items() if ", I only" not in k}) \
+        if agree is not None and near else []
     n_cross = sum(p.kind == "cross" for p in feats)
     per_place = ", ".join(f"{p.name} {sum(x.place == p.name for x in feats)} of {len(p.pairs)}" for p in places)
     f = merged(feats)
@@ -456,6 +542,23 @@ def analyse(places: list, depth_dir: Path, max_pairs: int, check: int) -> tuple[
         *kept_shares(feats, {k: v for k, v in filters().items() if k.startswith(("edge", "NeRF \\|", "\\|∇²"))}), "",
         edge_note, "",
         note, ""]
+    if agree is not None:
+        covered = np.mean([p.f["agree_others"][0] if len(p.f["err"]) else 0 for p in feats])
+        lines += [
+            "### 3. Agreement with the other trajectories' NeRFs", "",
+            f"Each frame rendered by the other trajectories' blocks of its place at the same (map) pose and render "
+            f"scale (`{agree_dir}`, `icdc render-depth --nerf-traj`), upsampled alike; on average {covered:.2f} other "
+            "NeRFs cover the frame I of a pair (a pose outside another trajectory's blocks has none from it). The "
+            "test keeps a pixel where enough of the others lie within the tolerance of the frame's own NeRF depth "
+            "(`agreeing`); a frame no other NeRF covers loses every pixel. \"I and J\" is the library's rule "
+            "(`DenseDepthSource(agree=…)`: both frames' depths filtered, q's bilinear support included); \"I only\" "
+            "filters the lifted pixel p alone.", "",
+            *agreement_breakdown(feats),
+            *filter_table(agree_rows), "",
+            f"The same on the {len(near)} pairs whose map poses lie ≤ {NEAR_M:g} m apart (of {len(feats)}; "
+            f"{sum(p.kind == 'cross' for p in near)} cross): what a training-pair rule with `--max-distance-m "
+            f"{NEAR_M:g}` would keep of these pairs (× oracle on those pairs):", "",
+            *filter_table(near_rows), ""]
     return lines, dict(scale=scale, pairs=len(feats), base=base)
 
 
@@ -466,6 +569,9 @@ def main() -> int:
     ap.add_argument("--depth", type=Path, nargs="+", default=[Path(".cache/sample_depth")],
                     help="one or more pre-rendered NeRF depth folders (icdc render-depth --poses MAP_DIR/joint); "
                          "one section each")
+    ap.add_argument("--agree", type=Path, default=None, metavar="DIR",
+                    help="the training frames rendered by the other trajectories' blocks, DIR/<nerf traj>/... "
+                         "(icdc render-depth --nerf-traj; at the render scale of --depth): adds section 3")
     ap.add_argument("--max-pairs", type=int, default=60, help="subset size (0: all training pairs)")
     ap.add_argument("--check", type=int, default=3, help="pairs on which the filter masks are checked by a re-run")
     ap.add_argument("--out", type=Path, default=Path("bench/sample/correspondence_errors.md"))
@@ -475,7 +581,7 @@ def main() -> int:
     t0 = time.perf_counter()
     places = [load_place(b, args.maps) for b in args.places]
     t_load = time.perf_counter() - t0
-    sections = [analyse(places, d, args.max_pairs, args.check)[0] for d in args.depth]
+    sections = [analyse(places, d, args.max_pairs, args.check, args.agree)[0] for d in args.depth]
     cmd = " ".join(["bench/bench_correspondence_errors.py"] + sys.argv[1:])
     text = "\n".join([
         "# Where the wrong NeRF-depth correspondences are, and filters on top of them", "",

@@ -16,8 +16,8 @@ from icdc_ros.correspondence import dense_correspondences
 from icdc_ros.correspondence.generate import bag_frames
 from icdc_ros.data.synth.domains import PRESETS
 from icdc_ros.evaluation.correspondence_quality import score_matches, true_targets
-from icdc_ros.correspondence.sources import (DenseDepthSource, FileDepth, HomographySource, NerfDepth,
-                                             SparseMapSource, make_source, truth_depth)
+from icdc_ros.correspondence.sources import (DenseDepthSource, FileAgree, FileDepth, HomographySource, NerfAgree,
+                                             NerfDepth, SparseMapSource, agreeing, make_source, truth_depth)
 from icdc_ros.features.dataset import CorrespondenceDataset
 from icdc_ros.geometry.poses import invert
 from icdc_ros.utils import InputError
@@ -208,3 +208,79 @@ def test_drop_depth_edges_removes_both_sides_of_a_step_and_sky_borders():
     assert np.isfinite(out[:, 2:4]).all() and np.isfinite(out[:, 6:]).all()
     assert np.isnan(drop_depth_edges(D, 1.05)[:, 7:10]).all()      # 10 % is an edge at 1.05
     assert drop_depth_edges(D, None) is D
+
+
+def test_agreeing_counts_the_others_within_tolerance():
+    d = np.array([[1.0, 2.0, 10.0, np.nan]], np.float32)
+    a = np.array([[1.1, 2.1, 10.4, 3.0]], np.float32)
+    b = np.array([[np.nan, 1.9, 12.0, 3.0]], np.float32)
+    keep = lambda *args, **kw: np.isfinite(agreeing(d, *args, **kw))[0].tolist()  # noqa: E731
+    assert keep([a, b], 0.15) == [True, True, False, False]
+    assert keep([b], 0.15) == [False, True, False, False]
+    assert keep([a, b], 0.15, need=2) == [False, True, False, False]
+    assert keep([a], 0.15, rel=0.05) == [True, True, True, False]     # 5 % of 10 m = 0.5 m > 0.4 m
+    assert keep([], 0.15) == [False] * 4                                # unchecked depth never passes as checked
+    np.testing.assert_array_equal(agreeing(d, [a], 0.15)[0, :2], d[0, :2])   # kept pixels keep their own depth
+    with pytest.raises(InputError, match="does not match"):
+        agreeing(d, [a[:, :2]], 0.15)
+
+
+def test_agreement_with_other_nerfs_filters_both_frames(frames, tmp_path):
+    """NerfAgree renders the frame with every other trajectory's blocks of the place (never its own); the source
+    keeps only pixels that enough of them confirm, in I and in J."""
+    for t in ("P1_dusk", "P1_snow", "P1_sunny"):
+        (tmp_path / "nerf" / t).mkdir(parents=True)
+        (tmp_path / "nerf" / t / "blocks.json").write_text("{}")
+    calls = []
+    W = frames[0].camera.width
+
+    class Fake:
+        def __init__(self, traj):
+            self.traj = traj
+
+        def render_depth(self, T_w_c, camera):
+            calls.append(self.traj)
+            d = next(f for f in frames if np.allclose(f.T_w_c, T_w_c)).depth.copy()
+            if self.traj == "P1_snow":       # agrees on the right half of the image only
+                d[:, : W // 2] += 1.0
+            elif self.traj == "P1_sunny":    # covers nothing
+                d[:] = np.nan
+            return d
+
+    agree = NerfAgree(tmp_path / "nerf", loader=lambda d, traj: Fake(traj))
+    plain = DenseDepthSource("truth", truth_depth).correspond(frames[0], frames[2])
+    src = DenseDepthSource("truth", truth_depth, agree=agree)
+    r = src.correspond(frames[0], frames[2])
+    assert sorted(set(calls)) == ["P1_snow", "P1_sunny"] and len(calls) == 4   # two frames × two other NeRFs
+    assert 100 < len(r.matches) < len(plain.matches)
+    assert r.matches[:, 0].min() >= W // 2 - 1 and r.matches[:, 2].min() >= W // 2 - 1   # I and J filtered
+    kept = {tuple(m) for m in plain.matches.round(3)}
+    assert all(tuple(m) in kept for m in r.matches.round(3))   # a filter: no match moves
+    assert len(DenseDepthSource("truth", truth_depth, agree=agree, agree_need=2).correspond(frames[0], frames[2]).matches) == 0
+    with pytest.raises(InputError, match="no trajectory's blocks"):
+        NerfAgree(tmp_path)
+
+
+def test_file_agreement_and_the_cli_flag(frames, tmp_path):
+    """depth-by:DIR (icdc render-depth --nerf-traj's layout): the frame's own trajectory folder is ignored; an
+    exact other view keeps every match; --agree applies to rendered depth only."""
+    write_depth_dir(tmp_path / "by" / "P1_snow", frames)
+    bad = [type(f)(**{**vars(f), "depth": f.depth + 3.0}) for f in frames]
+    write_depth_dir(tmp_path / "by" / "P1_dusk", bad)   # the frames' own trajectory: must not count
+    agree = FileAgree(tmp_path / "by")
+    assert [len(agree(f)) for f in frames[:2]] == [1, 1]
+    depth = FileDepth(write_depth_dir(tmp_path / "own", frames))
+    plain = DenseDepthSource("depth", depth).correspond(frames[0], frames[2])
+    same = DenseDepthSource("depth", depth, agree=agree).correspond(frames[0], frames[2])
+    np.testing.assert_array_equal(same.matches, plain.matches)
+    off = FileAgree(tmp_path / "none") if (tmp_path / "none").mkdir() is None else None
+    assert len(DenseDepthSource("depth", depth, agree=off).correspond(frames[0], frames[2]).matches) == 0
+    src = make_source(f"depth:{tmp_path / 'own'}", agree=f"depth-by:{tmp_path / 'by'}", agree_m=0.3)
+    assert src.agree is not None and src.agree_m == 0.3
+    with pytest.raises(InputError, match="applies to rendered depth"):
+        make_source("truth", agree=f"depth-by:{tmp_path / 'by'}")
+    with pytest.raises(InputError, match="expected one of"):
+        make_source(f"depth:{tmp_path / 'own'}", agree="bogus:x")
+    assert icdc(["correspondences", "--bags", str(BAG), "--source", "truth", "--out", str(tmp_path / "cli"),
+                 "--agree", f"depth-by:{tmp_path / 'by'}"]) == 2
+    assert not (tmp_path / "cli").exists()

@@ -77,6 +77,7 @@ def test_two_jobs_end_to_end(synth_split_dir, r2d2_weights, tmp_path):
     mtime = (out / "bench" / "r2d2_homography" / "seed0" / "relative" / "results.json").stat().st_mtime
     assert main(argv + ["--report-only"]) == 0
     again = json.loads((out / "report.json").read_text())
+    assert again["timings_s"]["benchmark_s"] == pytest.approx(rep["timings_s"]["benchmark_s"])  # reading ≠ benchmarking
     assert again["complete"] and again["methods"]["r2d2_homography"]["relative"] == \
         rep["methods"]["r2d2_homography"]["relative"]
     assert (out / "bench" / "r2d2_homography" / "seed0" / "relative" / "results.json").stat().st_mtime == mtime

@@ -105,3 +105,28 @@ def test_render_bag_at_the_map_poses(bag, map_dir, tmp_path, monkeypatch):
     assert icdc(["render-depth", "--nerf", str(tmp_path / "nerf"), "--bag", str(bag), "--out", str(tmp_path / "cli"),
                  "--scale", "0.5", "--poses", str(map_dir)]) == 0
     assert len(calls) == 7 and len(list((tmp_path / "cli" / "P1_sunny" / "cam0").glob("*.npy"))) == 7
+
+
+def test_render_bag_with_another_trajectorys_blocks(bag, map_dir, tmp_path, monkeypatch):
+    """--nerf-traj: the bag's frames rendered by another trajectory's blocks at the map's poses, filed under the
+    bag's own frame identities; the bag's own blocks are neither loaded nor checked."""
+    loaded, calls = [], []
+
+    def load(nerf_dir, traj):
+        loaded.append(traj)
+        return _fake_renderer(calls)(nerf_dir, traj)
+
+    monkeypatch.setattr(render, "load_renderer", load)
+    poses = read_map_poses(map_dir)
+    res = render.render_bag(tmp_path / "nerf", bag, tmp_path / "by" / "P1_snow", "all", 0.5, poses=map_dir,
+                            nerf_traj="P1_snow")
+    assert loaded == ["P1_snow"] and res["nerf_traj"] == "P1_snow" and res["frames"] == 7
+    assert [c[0] for c in calls] == [None] * 7   # no designated block: another trajectory's frames are not its own
+    assert all(np.array_equal(T, poses[n]) for (_, T, _), n in zip(calls, poses))
+    assert len(list((tmp_path / "by" / "P1_snow" / "P1_sunny" / "cam0").glob("*.npy"))) == 7
+    with pytest.raises(InputError, match="needs --poses"):
+        render.render_bag(tmp_path / "nerf", bag, tmp_path / "x", nerf_traj="P1_snow")
+    with pytest.raises(InputError, match="every frame"):
+        render.render_bag(tmp_path / "nerf", bag, tmp_path / "x", "held-out", poses=map_dir, nerf_traj="P1_snow")
+    assert icdc(["render-depth", "--nerf", str(tmp_path / "nerf"), "--bag", str(bag), "--out", str(tmp_path / "cli"),
+                 "--nerf-traj", "P1_snow"]) == 2

@@ -26,8 +26,8 @@ import numpy as np
 
 from icdc_ros.correspondence.dataset import write_frame, write_pair
 from icdc_ros.correspondence.dense import ALPHA_PX, BETA_M, dense_correspondences
-from icdc_ros.correspondence.sources import (SOURCES, DenseDepthSource, Frame, HomographySource, PairResult, PairSource,
-                                             make_source)
+from icdc_ros.correspondence.sources import (AGREE_M, AGREE_SOURCES, SOURCES, DenseDepthSource, Frame,
+                                             HomographySource, PairResult, PairSource, make_source)
 from icdc_ros.data import bagio
 from icdc_ros.data.poses_io import read_map_poses
 from icdc_ros.data.sync import TimeSynchronizer
@@ -161,6 +161,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--edge-ratio", type=float, default=0.0,
                         help="nerf/depth sources: drop depth pixels whose 3x3 max/min depth exceeds this "
                              "(0, the default: keep all; 1.2 suits full-resolution NeRF depth)")
+    parser.add_argument("--agree", default=None, metavar="SPEC",
+                        help="nerf/depth sources: keep only depth that another trajectory's NeRF of the place agrees "
+                             "with at the same pixel (" + " | ".join(AGREE_SOURCES) + "; off by default, beyond the "
+                             "paper; bench/sample/correspondence_errors.md)")
+    parser.add_argument("--agree-m", type=float, default=AGREE_M, help="agreement tolerance (m)")
+    parser.add_argument("--agree-rel", type=float, default=0.0,
+                        help="agreement tolerance relative to the depth (the larger of the two applies)")
     parser.add_argument("--pose-topic", default=None,
                         help="pose topic suffix (default: ground_truth/pose for --source truth, else camera/pose)")
     parser.add_argument("--poses", type=Path, default=None, metavar="MAP_DIR/joint",
@@ -173,19 +180,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def generate_dataset(bags: list[Path], source_spec: str, out: Path, alpha_px: float = ALPHA_PX, beta_m: float = BETA_M,
                      pose_topic: str | None = None, rule: TrainingRule | None = None, overwrite: bool = False,
-                     edge_ratio: float | None = None, poses: Path | None = None) -> dict:
+                     edge_ratio: float | None = None, poses: Path | None = None, agree: str | None = None,
+                     agree_m: float = AGREE_M, agree_rel: float = 0.0) -> dict:
     """The library twin of ``icdc correspondences``: frames of ``bags`` (in order) through the streaming pair
     rule and ``source_spec`` into the dataset ``out`` (written atomically); returns its report.
 
     ``poses`` (a map's poses.txt or its directory, :func:`~icdc_ros.data.poses_io.read_map_poses`):
     every frame takes its pose from there instead of ``pose_topic`` (pair selection and reprojection alike);
-    frames without a map pose are skipped, counted in the report's ``frames_without_map_pose``."""
+    frames without a map pose are skipped, counted in the report's ``frames_without_map_pose``.
+    ``agree``: the cross-NeRF agreement test (:func:`~icdc_ros.correspondence.sources.make_agree`), recorded in
+    the report."""
     from tqdm import tqdm
 
     out = Path(out)
     check_output_path(out, overwrite, "correspondences")
     map_poses = read_map_poses(poses) if poses is not None else None
-    source = make_source(source_spec, alpha_px, beta_m, edge_ratio)
+    source = make_source(source_spec, alpha_px, beta_m, edge_ratio, agree, agree_m, agree_rel)
     truth = source_spec == "truth"
     pose_topic = pose_topic or ("ground_truth/pose" if truth else "camera/pose")
     with atomic_path(out, "correspondences") as tmp:
@@ -207,6 +217,8 @@ def generate_dataset(bags: list[Path], source_spec: str, out: Path, alpha_px: fl
         report = gen.report()
         report["bags"] = [str(b) for b in bags]
         report["poses"] = str(poses) if poses is not None else pose_topic
+        if agree:
+            report["agree"] = {"spec": agree, "tol_m": agree_m, "rel": agree_rel}
         if map_poses is not None:
             report["frames_without_map_pose"] = without_pose
             if without_pose:
@@ -225,6 +237,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("; ".join(errors) or f"no bags in {args.bags}")
     rule = TrainingRule(ref_spacing_m=args.ref_spacing_m, max_distance_m=args.max_distance_m)
     report = generate_dataset(bags, args.source, args.out, args.alpha_px, args.beta_m, args.pose_topic, rule,
-                              args.overwrite, args.edge_ratio or None, args.poses)
+                              args.overwrite, args.edge_ratio or None, args.poses, args.agree, args.agree_m,
+                              args.agree_rel)
     print(json.dumps({k: report[k] for k in ("source", "pairs", "intra", "cross", "drops")}))
     return 0

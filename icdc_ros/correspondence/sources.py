@@ -28,6 +28,12 @@ background, and one NeRF agrees with itself there, so both tests pass such pixel
 On full-resolution NeRF depth ``EDGE_RATIO`` raises the precision for some density; on quarter-scale
 renders it removes most pixels and the trained network gets worse (``bench/RESULTS_correspondences.md``),
 hence off by default.
+
+Optionally (``agree``, off by default; beyond the paper) each frame's depth must agree with another
+trajectory's NeRF of the same place rendered at the same pose (:func:`agreeing`, ``icdc correspondences
+--agree``): the NeRFs of different domains are trained on different images, so their depth errors are
+largely independent, while an intra-domain pair's loop and depth tests compare one NeRF with itself.
+``bench/sample/correspondence_errors.md`` measures it.
 """
 from __future__ import annotations
 
@@ -45,6 +51,8 @@ from icdc_ros.geometry.poses import invert
 from icdc_ros.utils import InputError, logger
 
 SOURCES = ("nerf:DIR", "depth:DIR", "sparse:MAP_DIR", "sparse-both:MAP_DIR", "truth", "homography")
+AGREE_SOURCES = ("nerf:NERF_DIR", "depth-by:DIR")
+AGREE_M = 0.15   # default agreement tolerance (metres) between a frame's depth and another NeRF's at the same pixel
 EDGE_RATIO = 1.2   # the tuned edge_ratio: drop a pixel when its 3×3 neighbourhood's max / min depth exceeds it
 
 
@@ -170,6 +178,76 @@ class NerfDepth:
         return (None if depth is None else np.asarray(depth, np.float32)), frame.camera
 
 
+AgreeFn = Callable[[Frame], "list[tuple[np.ndarray, PinholeCamera]]"]
+
+
+class NerfAgree:
+    """``--agree nerf:NERF_DIR`` — the frame rendered by every other trajectory's blocks in ``NERF_DIR`` (one
+    place's NeRF folder: its subfolders with a ``blocks.json`` are trajectories) at the frame's pose, at the
+    camera of the frame's own depth."""
+
+    def __init__(self, nerf_dir: Path, loader: Callable | None = None):
+        self.nerf_dir = Path(nerf_dir)
+        if not self.nerf_dir.is_dir():
+            raise InputError(f"--agree nerf:{nerf_dir}: not a directory")
+        self.trajs = sorted(d.name for d in self.nerf_dir.iterdir() if (d / "blocks.json").is_file())
+        if not self.trajs:
+            raise InputError(f"--agree nerf:{nerf_dir}: no trajectory's blocks in it (no */blocks.json)")
+        self.inner = NerfDepth(self.nerf_dir, loader)   # one renderer per trajectory, loaded when first used
+
+    def __call__(self, frame: Frame, camera: PinholeCamera | None = None) -> list[tuple[np.ndarray, PinholeCamera]]:
+        import dataclasses
+
+        out = []
+        for t in self.trajs:
+            if t == frame.traj:
+                continue   # render with t's blocks: the frame under t's name, its pose and the depth's camera
+            as_t = dataclasses.replace(frame, name=f"{t}/{frame.name.split('/', 1)[1]}", camera=camera or frame.camera)
+            d = self.inner(as_t)
+            if d[0] is not None:
+                out.append(d)
+        return out
+
+
+class FileAgree:
+    """``--agree depth-by:DIR`` — pre-rendered views of the frame by other trajectories' blocks:
+    ``DIR/<nerf traj>/<traj>/<cam>/<stamp_ns>.npy`` (``icdc render-depth --nerf-traj NERF_TRAJ --out DIR/NERF_TRAJ``);
+    every ``<nerf traj>`` other than the frame's own that holds the frame counts."""
+
+    def __init__(self, root: Path):
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise InputError(f"--agree depth-by:{root}: not a directory")
+        self.by = {d.name: FileDepth(d) for d in sorted(self.root.iterdir()) if d.is_dir()}
+
+    def __call__(self, frame: Frame, camera: PinholeCamera | None = None) -> list[tuple[np.ndarray, PinholeCamera]]:
+        return [d for t, fn in self.by.items() if t != frame.traj and (d := fn(frame)) is not None]
+
+
+def make_agree(spec: str) -> AgreeFn:
+    kind, _, arg = spec.partition(":")
+    if kind == "nerf" and arg:
+        return NerfAgree(Path(arg))
+    if kind == "depth-by" and arg:
+        return FileAgree(Path(arg))
+    raise InputError(f"--agree {spec!r}: expected one of {' | '.join(AGREE_SOURCES)}")
+
+
+def agreeing(depth: np.ndarray, others: list[np.ndarray], tol_m: float = AGREE_M, rel: float = 0.0,
+             need: int = 1) -> np.ndarray:
+    """``depth`` (H×W, NaN invalid) with NaN where fewer than ``need`` of ``others`` (the same pixel grid) hold
+    a depth within ``max(tol_m, rel × depth)`` of it; no others (no other trajectory covers the frame): all
+    NaN, so an unchecked depth never passes as checked."""
+    d = np.asarray(depth, np.float64)
+    tol = np.maximum(tol_m, rel * np.nan_to_num(d, nan=0.0))
+    votes = np.zeros(d.shape, np.int32)
+    for o in others:
+        if o.shape != d.shape:
+            raise InputError(f"agreement depth {o.shape} does not match the frame's depth {d.shape}")
+        votes += np.nan_to_num(np.abs(d - np.asarray(o, np.float64)), nan=np.inf) <= tol
+    return np.where(votes >= need, depth, np.nan).astype(np.asarray(depth).dtype)
+
+
 def upsample_depth(depth: np.ndarray, depth_cam: PinholeCamera, cam: PinholeCamera) -> np.ndarray:
     """``depth`` (at ``depth_cam``, a scaled copy of ``cam``) sampled at every pixel of ``cam``: bilinear,
     NaN-aware (a pixel next to a hole stays NaN, so no depth is blended across invalid pixels), border
@@ -198,13 +276,22 @@ class DenseDepthSource:
     The α rule: a depth at another scale than the image (a render at ``render_scale``) is first upsampled to
     the image's resolution (:func:`upsample_depth`), so both tests run on the image's pixel grid, α counts
     full-resolution image pixels whatever the render scale, every image pixel can get a match, and
-    ``stats["pixels"]`` (the density's denominator) is the image's pixel count."""
+    ``stats["pixels"]`` (the density's denominator) is the image's pixel count.
+
+    ``agree`` (optional): the frame's views by other trajectories' NeRFs (:class:`NerfAgree`, :class:`FileAgree`);
+    each frame's upsampled depth keeps only the pixels where at least ``agree_need`` of them, upsampled alike,
+    lie within ``max(agree_m, agree_rel × depth)`` (:func:`agreeing`), in I and in J."""
 
     def __init__(self, kind: str, depth: DepthFn | None = None, alpha_px: float = ALPHA_PX, beta_m: float = BETA_M,
-                 cache: int = 64, edge_ratio: float | None = None):
+                 cache: int = 64, edge_ratio: float | None = None, agree: AgreeFn | None = None,
+                 agree_m: float = AGREE_M, agree_rel: float = 0.0, agree_need: int = 1):
         self.name, self.depth_fn = kind, depth or truth_depth
         self.alpha_px, self.beta_m, self.edge_ratio = alpha_px, beta_m, edge_ratio
+        self.agree, self.agree_m, self.agree_rel, self.agree_need = agree, agree_m, agree_rel, agree_need
+        if agree is not None and (agree_m < 0 or agree_rel < 0 or agree_need < 1):
+            raise InputError(f"agreement: tolerance must be ≥ 0 and need ≥ 1 (got {agree_m} m, {agree_rel}, {agree_need})")
         self._cache: OrderedDict[str, tuple | None] = OrderedDict()
+        self._image_cache: OrderedDict[str, np.ndarray] = OrderedDict()
         self._cache_size = cache
 
     def depth(self, frame: Frame):
@@ -217,14 +304,27 @@ class DenseDepthSource:
                 self._cache.popitem(last=False)
         return self._cache[frame.name]
 
+    def image_depth(self, frame: Frame) -> np.ndarray | None:
+        """The frame's depth on its image's pixel grid (upsampled, after the agreement test when ``agree``)."""
+        if frame.name not in self._image_cache:
+            d = self.depth(frame)
+            if d is None or d[0] is None:
+                return None
+            D = upsample_depth(np.asarray(d[0]), d[1], frame.camera)
+            if self.agree is not None:
+                others = [upsample_depth(np.asarray(o), c, frame.camera) for o, c in self.agree(frame, d[1])]
+                D = agreeing(D, others, self.agree_m, self.agree_rel, self.agree_need)
+            self._image_cache[frame.name] = D
+            if len(self._image_cache) > self._cache_size:
+                self._image_cache.popitem(last=False)
+        return self._image_cache[frame.name]
+
     def correspond(self, fi: Frame, fj: Frame) -> PairResult:
-        di, dj = self.depth(fi), self.depth(fj)
-        if di is None or dj is None or di[0] is None or dj[0] is None:
-            missing = fi.name if di is None or di[0] is None else fj.name
+        Di, Dj = self.image_depth(fi), self.image_depth(fj)
+        if Di is None or Dj is None:
+            missing = fi.name if Di is None else fj.name
             return PairResult(np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros(0, np.float32),
                               {"pixels": 1}, f"no depth for {missing}")
-        (Di, ci), (Dj, cj) = di, dj
-        Di, Dj = upsample_depth(np.asarray(Di), ci, fi.camera), upsample_depth(np.asarray(Dj), cj, fj.camera)
         r = dense_correspondences(Di, Dj, fi.camera.K, fj.camera.K, fi.T_w_c, fj.T_w_c, self.alpha_px, self.beta_m)
         return PairResult(r.matches, r.loop_err_px, r.depth_err_m, r.stats, r.reason)
 
@@ -351,10 +451,14 @@ class HomographySource:
 
 
 def make_source(spec: str, alpha_px: float = ALPHA_PX, beta_m: float = BETA_M,
-                edge_ratio: float | None = None) -> PairSource:
+                edge_ratio: float | None = None, agree: str | None = None, agree_m: float = AGREE_M,
+                agree_rel: float = 0.0) -> PairSource:
     """``nerf:DIR`` | ``depth:DIR`` | ``sparse:MAP_DIR`` | ``sparse-both:MAP_DIR`` | ``truth`` | ``homography``
-    → a source; ``edge_ratio`` applies to the rendered depth of ``nerf`` and ``depth`` (None: no edge filter,
-    the default)."""
+    → a source; ``edge_ratio`` and ``agree`` (``nerf:NERF_DIR`` | ``depth-by:DIR``, :func:`make_agree`) apply to
+    the rendered depth of ``nerf`` and ``depth`` (None: no edge filter, no agreement test, the defaults)."""
+    kind = spec.partition(":")[0]
+    if agree is not None and kind not in ("nerf", "depth"):
+        raise InputError(f"--agree applies to rendered depth (nerf:DIR or depth:DIR), not to --source {spec!r}")
     kind, _, arg = spec.partition(":")
     if kind == "truth" and not arg:
         return DenseDepthSource("truth", truth_depth, alpha_px, beta_m)
@@ -364,5 +468,6 @@ def make_source(spec: str, alpha_px: float = ALPHA_PX, beta_m: float = BETA_M,
         if kind.startswith("sparse"):
             return SparseMapSource(Path(arg), "reproject" if kind == "sparse" else "both")
         fn = FileDepth(Path(arg)) if kind == "depth" else NerfDepth(Path(arg))
-        return DenseDepthSource(kind, fn, alpha_px, beta_m, edge_ratio=edge_ratio)
+        return DenseDepthSource(kind, fn, alpha_px, beta_m, edge_ratio=edge_ratio,
+                                agree=make_agree(agree) if agree else None, agree_m=agree_m, agree_rel=agree_rel)
     raise InputError(f"--source {spec!r}: expected one of {' | '.join(SOURCES)}")

@@ -277,7 +277,8 @@ class Experiment:
         poses = "truth" if self.bench_poses == "truth" else str(self.map_dir(self.test_place) / "joint")
         out = self.run_dir / "bench" / method / f"seed{seed}"
         ex = None
-        if m.source is None:  # the same weights for every seed: extract the test images once
+        cached = all((out / kind / "results.json").is_file() for kind in BENCHMARKS)
+        if m.source is None and not cached:  # the same weights for every seed: extract the test images once
             from icdc_ros.features.registry import CachedExtractor, make_extractor
 
             if self._default_ex is None:
@@ -285,9 +286,12 @@ class Experiment:
                     extractor, weights, self.cfg.max_keypoints,
                     benchmark_options(extractor, self.cfg.r2d2_options, self.cfg.keypoint_rule)))
             ex = self._default_ex
-        return self._timed("benchmark_s", evaluate_method, method, extractor, weights, self.places[self.test_place],
-                           poses, out, seed, self.cfg.max_keypoints, self.cfg.r2d2_options, ex=ex,
-                           keypoint_rule=self.cfg.keypoint_rule)
+        args = (method, extractor, weights, self.places[self.test_place], poses, out, seed, self.cfg.max_keypoints,
+                self.cfg.r2d2_options)
+        kw = dict(ex=ex, keypoint_rule=self.cfg.keypoint_rule)
+        if cached:
+            return evaluate_method(*args, **kw)   # cached: reading results is not benchmark time (--report-only)
+        return self._timed("benchmark_s", evaluate_method, *args, **kw)
 
     def shared_stages(self) -> None:
         """The stages several methods use (the refined maps: the sparse source's points, the poses iCDC

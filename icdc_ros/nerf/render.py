@@ -193,31 +193,46 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--poses", type=Path, default=None, metavar="MAP_DIR/joint",
                         help="render at the refined map's poses (poses.txt or its directory) instead of the bag's "
                              "camera/pose; frames without a map pose are skipped and counted")
+    parser.add_argument("--nerf-traj", default=None, metavar="TRAJ",
+                        help="render the bag's frames with another trajectory's blocks of the same place (a second "
+                             "domain's geometry at these poses, e.g. for icdc correspondences --agree); needs --poses "
+                             "(a joint map's poses, the frame both trajectories' blocks share)")
     parser.add_argument("--overwrite", action="store_true")
 
 
 def render_bag(nerf_dir: Path, bag: Path, out: Path, frames: str = "all", scale: float = 1.0,
-               overwrite: bool = False, poses: Path | None = None) -> dict:
+               overwrite: bool = False, poses: Path | None = None, nerf_traj: str | None = None) -> dict:
     """The library twin of ``icdc render-depth``: depth files of the bag's frames (docs/design.md §5) under ``out``
     (refused when ``out/<traj>`` exists, unless ``overwrite``); returns counts.
 
     ``poses`` (a map's poses.txt or its directory, :func:`~icdc_ros.data.poses_io.read_map_poses`):
     render at the map's poses instead of the bag's ``camera/pose``; frames without a map pose are skipped,
-    counted as ``without_map_pose``."""
+    counted as ``without_map_pose``.
+
+    ``nerf_traj``: render with that trajectory's blocks instead of the bag's own (its held-out partition
+    does not apply: every frame of the bag is rendered; needs ``poses``, since another trajectory's blocks
+    share only the joint map's frame with this bag). The files keep the bag's frame identities, so
+    ``out`` holds one NeRF's view of the bag."""
     from tqdm import tqdm
 
     if not (0 < scale <= 4):
         raise InputError(f"--scale must be in (0, 4], got {scale}")
     traj = bagio.bag_trajectory(bag)
+    if nerf_traj is not None and poses is None:
+        raise InputError("render-depth --nerf-traj needs --poses MAP_DIR/joint (the joint map's frame)")
+    if nerf_traj is not None and frames != "all":
+        raise InputError("render-depth --nerf-traj renders every frame (--frames held-out is its own NeRF's split)")
     check_output_path(Path(out) / traj, overwrite, "render-depth")
     map_poses = None
     if poses is not None:
         from icdc_ros.data.poses_io import read_map_poses
 
         map_poses = read_map_poses(poses)
-    r = load_renderer(nerf_dir, traj)
-    r.check_bag(bag)
-    todo = list(bag_frames(bag, frames, r))
+    own = load_renderer(nerf_dir, traj) if nerf_traj is None else None
+    if own is not None:
+        own.check_bag(bag)
+    r = own or load_renderer(nerf_dir, nerf_traj)
+    todo = list(bag_frames(bag, frames, own)) if own is not None else list(bag_frames(bag, "all", r))
     without_pose = 0
     if map_poses is not None:
         n = len(todo)
@@ -226,13 +241,13 @@ def render_bag(nerf_dir: Path, bag: Path, out: Path, frames: str = "all", scale:
         if without_pose:
             logger.warning("%d frames of %s have no pose in %s: not rendered", without_pose, traj, poses)
     misses = 0
-    for name, T, cam in tqdm(todo, desc=f"render {traj}"):
+    for name, T, cam in tqdm(todo, desc=f"render {traj}" + (f" with {nerf_traj}" if nerf_traj else "")):
         c = cam.scaled(scale)
-        write_depth(out, name, r.render_depth(T, c, name))
+        write_depth(out, name, r.render_depth(T, c, name if own is not None else None))
         misses += bool(r.last_status)
         write_intrinsics(out, traj, "cam0", c, scale)
     logger.info("%d depth maps of %s → %s (%d without a trained block)", len(todo), traj, out, misses)
-    res = {"traj": traj, "frames": len(todo), "without_block": misses}
+    res = {"traj": traj, "frames": len(todo), "without_block": misses, "nerf_traj": nerf_traj or traj}
     if map_poses is not None:
         res.update(poses=str(poses), without_map_pose=without_pose)
     return res
@@ -241,5 +256,6 @@ def render_bag(nerf_dir: Path, bag: Path, out: Path, frames: str = "all", scale:
 def run(args: argparse.Namespace) -> int:
     threads_from_env()
     check_output_path(args.out, args.overwrite, "render-depth")
-    render_bag(args.nerf, args.bag, args.out, args.frames, args.scale, overwrite=True, poses=args.poses)
+    render_bag(args.nerf, args.bag, args.out, args.frames, args.scale, overwrite=True, poses=args.poses,
+               nerf_traj=args.nerf_traj)
     return 0
