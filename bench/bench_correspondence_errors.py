@@ -575,6 +575,7 @@ def main() -> int:
     ap.add_argument("--max-pairs", type=int, default=60, help="subset size (0: all training pairs)")
     ap.add_argument("--check", type=int, default=3, help="pairs on which the filter masks are checked by a re-run")
     ap.add_argument("--out", type=Path, default=Path("bench/sample/correspondence_errors.md"))
+    ap.add_argument("--load", default="", help="what else ran on the machine, for the record's header")
     args = ap.parse_args()
     setup_logging()
     threads_from_env()
@@ -585,10 +586,10 @@ def main() -> int:
     cmd = " ".join(["bench/bench_correspondence_errors.py"] + sys.argv[1:])
     text = "\n".join([
         "# Where the wrong NeRF-depth correspondences are, and filters on top of them", "",
-        f"Command: `nice -n 10 .venv/bin/python {cmd}` (OMP_NUM_THREADS=1 ICDC_TORCH_THREADS=1; inputs: the refined "
+        f"Command: `.venv/bin/python {cmd}` (OMP_NUM_THREADS=1 ICDC_TORCH_THREADS=1; inputs: the refined "
         "maps and the NeRF depth pre-rendered at the map's poses, `bench/bench_sample_correspondences.py`'s "
         "docstring)  ",
-        f"Machine: {cpu_model()}, {os.cpu_count()} cores, shared with the main job at nice 10; "
+        f"Machine: {cpu_model()}, {os.cpu_count()} cores{'; ' + args.load if args.load else ''}; "
         f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC; {time.perf_counter() - t0:.0f} s in all ({t_load:.0f} s "
         f"loading the places); load average {os.getloadavg()[0]:.2f} at the end.", "",
         f"Truth: `true_targets(rel_depth={TRUTH_REL_DEPTH:g})` (`bench_sample_correspondences.py`'s second scoring); "

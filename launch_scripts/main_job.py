@@ -13,7 +13,8 @@ reported under ``runs/<name>/`` (linked as ``runs/latest``).
    (R2D2 fine-tuned from the official weights on the iCDC correspondences), while ``localizer`` localizes a
    query trajectory of the test place and follows the trainer's checkpoints.
 4. The relative and absolute benchmark of ``r2d2_default`` and the freshly trained ``r2d2_icdc`` on the
-   test place (``icdc_ros.experiment.evaluate_method``, the experiment's code path).
+   test place (``icdc_ros.experiment.evaluate_method``, the experiment's code path), on each test trajectory's
+   first ``--bench-frames`` frames (default 16 of the sample's 40, for the 15-minute budget; 0: all).
 5. ``report.md`` / ``report.json`` / figures; the full method table of ``icdc experiment`` is shown from
    its cached results (``--experiment-report``), labelled with their date and command, never as this run's.
 
@@ -69,6 +70,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="top-k: every network the same count (detection thresholds at 0); thresholds: each "
                          "network's own detection thresholds")
     ap.add_argument("--r2d2-options", default='{"min_size": 64}', help="JSON R2D2 pyramid options")
+    ap.add_argument("--bench-frames", type=int, default=16, metavar="N",
+                    help="benchmark each test trajectory's first N frames (the 15-minute budget of make demo on a "
+                         "2-core CPU; the report says so); 0: every frame, as icdc experiment does")
     ap.add_argument("--experiment-report", type=Path, default=EXPERIMENT_REPORT,
                     help="cached `icdc experiment` report.json shown as the full method table")
     ap.add_argument("--view", action="store_true", help="serve the Foxglove live view on ws://127.0.0.1:PORT "

@@ -58,3 +58,24 @@ def test_relative_benchmark_bad_inputs(place, tmp_path):
     res = main([place[0]], "truth", tmp_path / "r2", max_distance_m=0.01, max_angle_deg=0.01)
     assert res["empty_trajectory_pairs"][0]["reason"] == "no keyframes in range"
     assert res["trajectory_pairs"] == []
+
+
+def test_max_frames_benchmarks_a_stretch_of_the_place(place, tmp_path):
+    """--max-frames N: each trajectory's first N frames, for the relative benchmark (the CLI) and both benchmarks'
+    shared loader; 0 keeps all, a negative N is refused."""
+    from icdc_ros.benchmark.relative import load_benchmark_trajectories
+    from icdc_ros.utils import InputError
+
+    full, _ = load_benchmark_trajectories(place, "truth")
+    cut, _ = load_benchmark_trajectories(place, "truth", 5)
+    assert [len(t) for t in full] == [12, 12] and [len(t) for t in cut] == [5, 5]
+    for a, b in zip(full, cut):
+        assert b.names == a.names[:5] and np.array_equal(b.T_w_c, a.T_w_c[:5]) and len(b.images) == 5
+    assert [len(t) for t in load_benchmark_trajectories(place, "truth", 0)[0]] == [12, 12]
+    with pytest.raises(InputError, match="max-frames"):
+        load_benchmark_trajectories(place, "truth", -1)
+    out = tmp_path / "cut"
+    assert cli(["benchmark", "relative", "--bags", *map(str, place), "--poses", "truth", "--max-frames", "5",
+                "--out", str(out), "--workers", "1"]) == 0
+    used = {n for p in json.loads((out / "results.json").read_text())["pairs"] for n in (p["name0"], p["name1"])}
+    assert used and used <= {n for t in cut for n in t.names}

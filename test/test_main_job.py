@@ -36,6 +36,7 @@ def test_main_job_runs_the_pipeline(synth_split_dir, r2d2_weights, tmp_path, rep
     assert (runs / "latest").resolve() == run.resolve()
     rep = json.loads((run / "report.json").read_text())
     assert rep["train_places"] == ["P1"] and rep["test_place"] == "P2"
+    assert rep["bench_frames"] == 16 and rep["methods"]["r2d2_default"]["seeds"][0]["max_frames"] == 16  # the default
     on = rep["online"]["summary"]
     assert on["checkpoint"] and (run / on["checkpoint"]).is_file()  # relative to the run: no machine path
     assert str(tmp_path) not in (run / "report.json").read_text()
@@ -48,6 +49,7 @@ def test_main_job_runs_the_pipeline(synth_split_dir, r2d2_weights, tmp_path, rep
             assert set(r["absolute"][kind]) == {"0.25m_2deg", "0.5m_5deg", "5m_10deg"}
     assert rep["methods"]["r2d2_icdc"]["weights"] == on["checkpoint"]
     md = (run / "report.md").read_text()
+    assert "first 16 frames (`--bench-frames`" in md
     assert "cached `icdc experiment` results (not this run)" in md and "2026-01-01" in md and "cached marker" in md
     assert (run / "cdf.png").stat().st_size > 10_000 and (run / "overview.png").is_file()
     # a second run with the same name is refused (never overwrites a report)

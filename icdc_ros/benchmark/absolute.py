@@ -44,7 +44,7 @@ def main(bags: list[Path], poses: str, out: Path, extractor: str = DEFAULT_EXTRA
          retrieval: str = "truth", global_descriptor: str = "thumbnail", k: int = 10, max_keypoints: int = 2048,
          map_every: int = 2, query_every: int = 1, cfg: PoseConfig | None = None, overwrite: bool = False,
          extractor_options: dict | str | None = None,
-         ex: Extractor | None = None, reference_maps: dict | None = None) -> dict:
+         ex: Extractor | None = None, reference_maps: dict | None = None, max_frames: int = 0) -> dict:
     """``reference_maps``: a dict shared by calls that differ only in ``retrieval`` (the experiment runs both
     retrievals with one network): each reference trajectory's map is triangulated once and reused."""
     out = Path(out)
@@ -52,7 +52,7 @@ def main(bags: list[Path], poses: str, out: Path, extractor: str = DEFAULT_EXTRA
     if retrieval not in RETRIEVALS:
         raise InputError(f"--retrieval must be one of {RETRIEVALS}, not {retrieval!r}")
     cfg = cfg or PoseConfig()
-    trajs, skipped = load_benchmark_trajectories(bags, poses)
+    trajs, skipped = load_benchmark_trajectories(bags, poses, max_frames)
     if len({t.traj for t in trajs}) != len(trajs):
         raise InputError("two bags hold the same trajectory: " + ", ".join(t.traj for t in trajs))
     if not trajs:
@@ -158,5 +158,5 @@ def run(args: argparse.Namespace) -> int:
     main(args.bags, args.poses, args.out, args.extractor, args.weights, args.retrieval, args.global_descriptor,
          args.k, args.max_keypoints, args.map_every, args.query_every,
          PoseConfig(min_inliers=args.min_inliers, max_error_px=args.max_error_px, seed=args.seed), args.overwrite,
-         args.extractor_options)
+         args.extractor_options, max_frames=args.max_frames)
     return 0

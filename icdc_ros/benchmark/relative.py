@@ -49,10 +49,13 @@ def _with_poses(t: Trajectory, poses: dict[str, np.ndarray] | None) -> Trajector
     return t
 
 
-def load_benchmark_trajectories(bags: list[Path], poses: str) -> tuple[list[Trajectory], list[dict]]:
+def load_benchmark_trajectories(bags: list[Path], poses: str, max_frames: int = 0) -> tuple[list[Trajectory], list[dict]]:
     """The bags' trajectories with their benchmark poses: ``poses`` is ``truth`` (ground_truth/pose) or a
     map directory / poses.txt (frames without a pose there are dropped). Shared by the relative and the
-    absolute benchmark; returns (trajectories, skipped bags with reasons)."""
+    absolute benchmark; returns (trajectories, skipped bags with reasons). ``max_frames`` > 0: only each
+    trajectory's first that many frames with a benchmark pose (a shorter stretch of the place; 0: all)."""
+    if max_frames < 0:
+        raise InputError(f"--max-frames must be ≥ 0 (0: every frame), got {max_frames}")
     pose_map = None
     if poses != "truth":
         p = Path(poses)
@@ -65,6 +68,8 @@ def load_benchmark_trajectories(bags: list[Path], poses: str) -> tuple[list[Traj
     trajs, skipped = [], []
     for b in tqdm(bags, desc="read bags", unit="bag", leave=False):
         t = _with_poses(load_trajectory(b), pose_map)
+        if t is not None and max_frames and len(t) > max_frames:
+            t = t.subset(np.arange(max_frames))
         (trajs.append(t) if t is not None else skipped.append({"bag": str(b), "reason": "no frame in --poses"}))
     return trajs, skipped
 
@@ -98,12 +103,12 @@ def main(bags: list[Path], poses: str, out: Path, extractor: str = DEFAULT_EXTRA
          max_keypoints: int = 2048, estimator: str = "poselib", threshold_px: float = 1.0, ratio: float | None = None,
          seed: int = 0, ref_spacing_m: float = 10.0, query_spacing_m: float = 2.0, max_distance_m: float = 8.0,
          max_angle_deg: float = 45.0, overwrite: bool = False, extractor_options: dict | str | None = None,
-         ex: Extractor | None = None, workers: int = 0) -> dict:
+         ex: Extractor | None = None, workers: int = 0, max_frames: int = 0) -> dict:
     out = Path(out)
     check_output_path(out, overwrite, "benchmark")
     if estimator not in ESTIMATORS:
         raise InputError(f"unknown --estimator {estimator!r}; known: {', '.join(ESTIMATORS)}")
-    trajs, skipped = load_benchmark_trajectories(bags, poses)
+    trajs, skipped = load_benchmark_trajectories(bags, poses, max_frames)
     ex = ex or make_extractor(extractor, weights, max_keypoints, extractor_options)
     by_name = {n: (t, i) for t in trajs for i, n in enumerate(t.names)}
     errors: dict[tuple[str, str], list[float]] = {}
@@ -163,6 +168,8 @@ def add_input_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weights", default=None)
     p.add_argument("--extractor-options", default="",
                    help='JSON extractor options, e.g. \'{"min_size": 96}\' for the R2D2 pyramid on small images')
+    p.add_argument("--max-frames", type=int, default=0, metavar="N",
+                   help="only each trajectory's first N frames (a shorter stretch of the place; 0: all)")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -180,5 +187,5 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     main(args.bags, args.poses, args.out, args.extractor, args.weights, args.max_keypoints, args.estimator,
          args.threshold_px, args.ratio, args.seed, overwrite=args.overwrite,
-         extractor_options=args.extractor_options, workers=args.workers)
+         extractor_options=args.extractor_options, workers=args.workers, max_frames=args.max_frames)
     return 0

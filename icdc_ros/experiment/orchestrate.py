@@ -46,14 +46,15 @@ def has_truth(bag: Path) -> bool:
 
 def evaluate_method(name: str, extractor: str, weights: str | Path | None, test_bags: list[Path], poses: str,
                     out: Path, seed: int, max_keypoints: int = 1024, extractor_options: dict | None = None,
-                    resume: bool = True, ex=None, keypoint_rule: str = "top-k") -> dict:
+                    resume: bool = True, ex=None, keypoint_rule: str = "top-k", max_frames: int = 0) -> dict:
     """Relative + absolute benchmarks of one network on the test place → ``out/{relative,absolute,
     absolute_global}/`` and the per-method summary of report.json. Absolute pose runs twice on the same
     reference maps: ``absolute`` retrieves by the query's true pose (an oracle), ``absolute_global`` by the
     global descriptor (the headline, as the paper's NetVLAD). Every network keeps ``max_keypoints`` under
     ``keypoint_rule`` (``features.registry.KEYPOINT_RULES``). Features are extracted once for all three;
     pass a ``CachedExtractor`` as ``ex`` to share them across seeds of the same weights (it must have been
-    built with ``benchmark_options(extractor, options, keypoint_rule)``)."""
+    built with ``benchmark_options(extractor, options, keypoint_rule)``). ``max_frames`` > 0: only each test
+    trajectory's first that many frames (the main job's budget; the experiment benchmarks every frame)."""
     from icdc_ros.benchmark import absolute, relative
     from icdc_ros.features.registry import CachedExtractor, make_extractor
 
@@ -69,16 +70,16 @@ def evaluate_method(name: str, extractor: str, weights: str | Path | None, test_
             w = str(weights) if weights else None
             if kind == "relative":
                 relative.main(test_bags, poses, out / kind, extractor, w, max_keypoints, seed=seed, overwrite=True,
-                              extractor_options=opts, ex=ex)
+                              extractor_options=opts, ex=ex, max_frames=max_frames)
             else:
                 absolute.main(test_bags, poses, out / kind, extractor, w, max_keypoints=max_keypoints, overwrite=True,
                               retrieval="truth" if kind == "absolute" else "global", extractor_options=opts, ex=ex,
-                              cfg=_pose_config(seed), reference_maps=maps)
+                              cfg=_pose_config(seed), reference_maps=maps, max_frames=max_frames)
             logger.info("%s seed %d: %s benchmark in %.0f s", name, seed, kind, time.time() - t0)
         results[kind] = json.loads(f.read_text())
     return {"relative": summarize_relative(results["relative"]), "absolute": summarize_absolute(results["absolute"]),
             "absolute_global": summarize_absolute(results["absolute_global"]), "keypoint_rule": keypoint_rule,
-            "max_keypoints": max_keypoints}
+            "max_keypoints": max_keypoints, **({"max_frames": max_frames} if max_frames else {})}
 
 
 def training_of(checkpoint: Path) -> dict:
@@ -341,6 +342,7 @@ class Experiment:
             per_method[method] = {"unavailable": "pending: not run yet (the run was interrupted; --resume finishes it)"}
         for method, why in self.unavailable.items():
             per_method.setdefault(method, {"unavailable": why})
+        self.timings = self.load_timings()   # every process's stage times so far (--jobs workers, earlier runs)
         report = {
             "command": "icdc experiment", "started_utc": self.started_utc,
             "invocation_utc": datetime.fromtimestamp(t0, timezone.utc).isoformat(timespec="seconds"),

@@ -43,6 +43,7 @@ class MainJobOptions:
     max_keypoints: int = 512               # per image (the sample's calibrated k, bench/RESULTS_sample.md)
     keypoint_rule: str = "top-k"           # the benchmarks' rule (features.registry.KEYPOINT_RULES)
     r2d2_options: str = '{"min_size": 64}'  # JSON
+    bench_frames: int = 0                  # benchmark each test trajectory's first N frames (0: all)
     view: dict = field(default_factory=dict)  # live-view OnlineConfig keys (view, view_port, view_record)
 
 
@@ -115,6 +116,7 @@ def run_main_job(opts: MainJobOptions, repo: Path, run_graph: Callable[..., dict
         logger.error("--query %s is not a trajectory of the test place %s", query, exp.test_place)
         return 2
     report["query"] = query
+    report["bench_frames"] = opts.bench_frames
     train_bags = [b for p in exp.train_places for b in exp.places[p]]
     methods: dict[str, dict] = {m: {"unavailable": why} for m, why in exp.unavailable.items() if m.startswith("r2d2")}
     ok = True
@@ -145,7 +147,7 @@ def run_main_job(opts: MainJobOptions, repo: Path, run_graph: Callable[..., dict
                 continue
             run = stage("benchmark_s", evaluate_method, m, "r2d2", w, test_bags, poses_for_bench,
                         run_dir / "bench" / m / "seed0", 0, opts.max_keypoints, r2d2_options,
-                        keypoint_rule=opts.keypoint_rule)
+                        keypoint_rule=opts.keypoint_rule, max_frames=opts.bench_frames)
             methods[m] = {**mean_spread([run]), "seeds": [run], "family": "r2d2", "weights": str(w)}
             if m == "r2d2_icdc":
                 methods[m]["training"] = training_of(Path(w))

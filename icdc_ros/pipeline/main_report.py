@@ -45,7 +45,9 @@ def report_markdown(run_dir: Path, report: dict) -> str:
          "training). In one process and one executor: `bag_player` (refined poses) → `depth_renderer` (NeRF blocks) → "
          "`correspondence_generator` (α = 2 px, β = 15 cm) → `extractor_trainer` (R2D2 from the official weights), "
          f"while `localizer` localized `{report.get('query', '—')}` and followed the trainer's checkpoints; then the "
-         "relative and absolute benchmarks of `r2d2_default` and the freshly trained `r2d2_icdc` on the test place.", ""]
+         "relative and absolute benchmarks of `r2d2_default` and the freshly trained `r2d2_icdc` on the test place"
+         + (f" — on each test trajectory's first {report['bench_frames']} frames (`--bench-frames`, the budget's "
+            "subset; `icdc experiment` benchmarks every frame)." if report.get("bench_frames") else "."), ""]
     on = (report.get("online") or {}).get("summary")
     if on:
         L += ["## Online graph", ""] + online_lines(on) + [""]
