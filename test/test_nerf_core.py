@@ -261,7 +261,7 @@ def test_render_and_eval_cli(trained, tmp_path):
 
     root, _ = trained
     out = tmp_path / "depth"
-    assert render.run(Namespace(nerf=root / "nerf", bag=BAG, out=out, frames="held-out", scale=0.5, overwrite=False, poses=None)) == 0
+    assert render.run(Namespace(nerf=root / "nerf", bag=BAG, out=out, frames="held-out", scale=0.5, overwrite=False, poses=None, nerf_traj=None)) == 0
     files = sorted((out / "P1_sunny" / "cam0").glob("*.npy"))
     tr = load_trajectory(BAG, images=False)
     assert len(files) == len(range(4, len(tr), 5))                   # every 5th frame held out
@@ -269,7 +269,7 @@ def test_render_and_eval_cli(trained, tmp_path):
     assert (K["width"], K["height"]) == (tr.camera.width // 2, tr.camera.height // 2)
     assert np.load(files[0]).dtype == np.float32
     with pytest.raises(InputError, match="exists"):
-        render.run(Namespace(nerf=root / "nerf", bag=BAG, out=out, frames="held-out", scale=0.5, overwrite=False, poses=None))
+        render.run(Namespace(nerf=root / "nerf", bag=BAG, out=out, frames="held-out", scale=0.5, overwrite=False, poses=None, nerf_traj=None))
     rep = evaluate.evaluate(root / "nerf", BAG, tmp_path / "eval", max_frames=3)
     s = rep["summary"]["block_000"]
     assert s["crossing_le20m"]["coverage"] > 0.5 and s["crossing_le20m"]["median_abs_m"] < 10.0
