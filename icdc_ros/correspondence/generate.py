@@ -164,7 +164,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--agree", default=None, metavar="SPEC",
                         help="nerf/depth sources: keep only depth that another trajectory's NeRF of the place agrees "
                              "with at the same pixel (" + " | ".join(AGREE_SOURCES) + "; off by default, beyond the "
-                             "paper; bench/sample/correspondence_errors.md)")
+                             "paper; bench/sample/correspondence_agreement.md)")
     parser.add_argument("--agree-m", type=float, default=AGREE_M, help="agreement tolerance (m)")
     parser.add_argument("--agree-rel", type=float, default=0.0,
                         help="agreement tolerance relative to the depth (the larger of the two applies)")

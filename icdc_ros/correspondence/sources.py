@@ -33,7 +33,7 @@ Optionally (``agree``, off by default; beyond the paper) each frame's depth must
 trajectory's NeRF of the same place rendered at the same pose (:func:`agreeing`, ``icdc correspondences
 --agree``): the NeRFs of different domains are trained on different images, so their depth errors are
 largely independent, while an intra-domain pair's loop and depth tests compare one NeRF with itself.
-``bench/sample/correspondence_errors.md`` measures it.
+``bench/sample/correspondence_agreement.md`` measures it (and why it stays off: ``bench/experiment/variants.md``).
 """
 from __future__ import annotations
 
