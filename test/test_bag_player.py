@@ -152,6 +152,8 @@ def check_frame(topic_msg, traj: str, i: int, kind: str, prefix: str | None = No
 def test_every_message_in_order_sequential(ros, bags, executor):
     rec, node, _ = replay([bags["A"], bags["B"]], {"rate": 0.0}, executor=executor)
     assert node.sent == 2 * (1 + 4 * N) and not node.errors
+    assert node.sent_by_topic["/A/camera/image_raw"] == N == node.sent_by_topic["/B/camera/pose"]
+    assert sum(node.sent_by_topic.values()) == node.sent
     for kind in KINDS:
         got = rec.of(kind)
         assert len(got) == 2 * N, kind

@@ -413,3 +413,43 @@ def test_eval_depth_render_poses(trained, tmp_path):
         evaluate.render_poses(load_trajectory(BAG, "cam0", images=False),
                               type("R", (), {"partition": {"map": str(tmp_path / "gone")},
                                              "nerf_dir": root / "nerf", "traj": "P1_sunny"})(), "map")
+
+
+def test_planarity_prior_patches_and_loss():
+    """Plus-shaped patches lie wholly inside one frame with arms of the stride; the prior is zero on any plane
+    (1/z affine in the pixel), positive on a bump, and weaker across an image edge."""
+    from icdc_ros.nerf.train import PATCH, patch_rays, planarity_loss
+
+    layout = torch.tensor([[0, 40, 20], [800, 30, 10]])            # two frames: 40×20 and 30×10 pixels
+    q = patch_rays(layout, 2000, torch.Generator().manual_seed(0), stride=3)
+    assert q.shape == (2000, len(PATCH))
+    frame = (q[:, 0] >= 800).long()
+    start, w, h = layout[frame, 0], layout[frame, 1], layout[frame, 2]
+    u, v = (q - start[:, None]) % w[:, None], (q - start[:, None]) // w[:, None]
+    assert bool(((v >= 0) & (v < h[:, None]) & (u >= 0) & (u < w[:, None])).all())
+    assert bool((u[:, 1] == u[:, 0] - 3).all() and (u[:, 2] == u[:, 0] + 3).all() and (v[:, 1:3] == v[:, :1]).all())
+    assert bool((v[:, 3] == v[:, 0] - 3).all() and (v[:, 4] == v[:, 0] + 3).all())
+    assert set(frame.tolist()) == {0, 1}
+    vv, uu = torch.meshgrid(torch.arange(20.0), torch.arange(40.0), indexing="ij")
+    z = (1.0 / (0.01 * uu + 0.02 * vv + 0.1)).reshape(-1)
+    q0 = patch_rays(layout[:1], 200, torch.Generator().manual_seed(1), stride=3)
+    flat = torch.zeros(800, 1)
+    assert float(planarity_loss(z[q0], flat[q0], 0.05)) == pytest.approx(0.0, abs=1e-6)
+    bump = z.clone()
+    bump[q0[:, 0]] *= 1.2
+    on_flat = float(planarity_loss(bump[q0], flat[q0], 0.05))
+    assert on_flat > 0.05
+    edge = torch.zeros(len(q0), len(PATCH), 1)
+    edge[:, 2] = 0.5                                                  # an intensity edge across every patch
+    assert 0 < float(planarity_loss(bump[q0], edge, 0.05)) < 0.01 * on_flat
+
+
+def test_planarity_and_stereo_only_training(trained, tmp_path):
+    """A block trains with the planarity prior and without the map's depth rays (stereo depth alone)."""
+    from icdc_ros.nerf import train as T
+
+    root, _ = trained
+    cfg = NerfConfig.from_dict({**TINY.to_dict(), "planarity_weight": 1.0, "planarity_patches": 16,
+                                "depth_rays_per_step": 0, "keypoint_error_threshold_m": 1e3})
+    man = T.train([BAG], root / "map", tmp_path / "n", cfg, 60.0, holdout_every=5, shard=(0, 2), steps=20)[0]
+    assert man["status"] == "trained" and man["steps"] == 20 and np.isfinite(man["keypoint_error_m"])

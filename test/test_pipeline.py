@@ -172,12 +172,41 @@ class _Trainer:
         self.paused = True
 
 
+def test_stream_waits_for_every_published_frame_not_the_recorders_count():
+    """At the player's end the last frames may still sit in the subscribers' queues: the recorder, the renderers
+    and the generator have all seen 238 of the 240 frames published. The stream is done only when every
+    published frame with a pose is rendered and generated (ending on the recorder's count lost those frames)."""
+    from icdc_ros.pipeline.coordinator import Coordinator
+
+    node, ex = _TimerNode(), _Executor()
+    player = SimpleNamespace(done=_Done(), player=SimpleNamespace(poses_missing=1), sent=720,
+                             sent_by_topic={"/P1_a/camera/image_raw": 120, "/P1_b/camera/image_raw": 120,
+                                            "/P1_a/camera/pose": 119, "/P1_b/camera/pose": 120})
+    gen = SimpleNamespace(frames_in=238, flushed=False, gen=SimpleNamespace(pairs=3))
+    gen.flush = lambda: setattr(gen, "flushed", True)
+    loc = SimpleNamespace(network="r2d2@official", localized=0, busy=False, checkpoints=[])
+    renderer = SimpleNamespace(rendered=238)
+    coord = Coordinator(node, ex, lambda k: SimpleNamespace(done=_Done()), _Trainer, player, [renderer], gen, loc,
+                        SimpleNamespace(frames=238), 0, OnlineConfig(idle_s=60.0))
+    for _ in range(3):
+        node.tick()
+    assert coord.state == "stream" and not gen.flushed          # 239 frames have a pose, 238 are rendered
+    renderer.rendered = 239
+    node.tick()
+    assert coord.state == "stream" and not gen.flushed          # rendered, not yet through the generator
+    gen.frames_in = 239
+    node.tick()
+    assert gen.flushed and coord.state == "train"
+    assert [e for e in coord.events if e["event"] == "stream done"][0]["generator_frames"] == 239
+
+
 def test_coordinator_runs_its_states_through_duck_typed_parts():
     """stream → train → (checkpoint) swap → round → done with stand-ins for the nodes (no ROS)."""
     from icdc_ros.pipeline.coordinator import Coordinator
 
     node, ex, trainers, query_players = _TimerNode(), _Executor(), [], []
-    player = SimpleNamespace(done=_Done(), player=SimpleNamespace(poses_missing=0), sent=4)
+    player = SimpleNamespace(done=_Done(), player=SimpleNamespace(poses_missing=0), sent=4,
+                             sent_by_topic={"/P1_a/camera/image_raw": 2, "/P1_a/camera/pose": 2})
     gen = SimpleNamespace(frames_in=2, flushed=False, gen=SimpleNamespace(pairs=3))
     gen.flush = lambda: setattr(gen, "flushed", True)
     loc = SimpleNamespace(network="r2d2@official", localized=0, busy=False, checkpoints=[])

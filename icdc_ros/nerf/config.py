@@ -72,6 +72,15 @@ class NerfConfig:
     stereo_consistency_px: float = 0.0   # > 0: keep SGBM pixels that a neighbouring stereo frame sees alike
     stereo_filter: bool = True           # dark-image filters of SGBM (icdc_ros.nerf.stereo.sgbm_depth)
     stereo_consistency_min_share: float = 0.05   # fewer of a frame's pixels confirmed: it keeps them all
+    # planarity prior (what stereo leaves unsupervised: a dark road, a plain wall): on random plus-shaped 5-pixel
+    # patches (arms of planarity_stride_px) of the training images, the second differences of inverse depth along
+    # x and y (zero on any plane: there 1/z is affine in the pixel coordinates) relative to the centre's inverse
+    # depth, Charbonnier-penalised, down-weighted at image edges (exp(−|∇I| / tau)); 0 = off (the committed
+    # blocks). bench/RESULTS_sample.md, "What the depth error is made of", measures it.
+    planarity_weight: float = 0.0
+    planarity_patches: int = 64
+    planarity_stride_px: int = 4
+    planarity_edge_tau: float = 0.05
     runs: int = 1                     # runs per try, each on a slightly transformed scene (paper: several)
     max_tries: int = 3                # tries (of `runs` runs) before the block is abandoned
     keypoint_error_threshold_m: float = 1.0  # a run is good when its mean keypoint depth error is below this

@@ -64,6 +64,43 @@ def pixel_rays(fr: Frames, idx: list[int], tf: SceneTransform, dev) -> RaySet:
     return RaySet(cat(os), cat(ds), cat(cs))
 
 
+def frame_layout(fr: Frames, idx: list[int], dev) -> torch.Tensor:
+    """F×3 (first ray index, width, height) of each frame's pixels in ``pixel_rays``' order (row-major)."""
+    sizes = [(fr.cameras[i].width, fr.cameras[i].height) for i in idx]
+    starts = np.concatenate([[0], np.cumsum([w * h for w, h in sizes])[:-1]])
+    return torch.tensor([[int(s), w, h] for s, (w, h) in zip(starts, sizes)], dtype=torch.long, device=dev)
+
+
+PATCH = ((0, 0), (-1, 0), (1, 0), (0, -1), (0, 1))    # (du, dv): centre, left, right, up, down
+
+
+def patch_rays(layout: torch.Tensor, n: int, gen: torch.Generator, stride: int = 1) -> torch.Tensor:
+    """n×5 indices into ``pixel_rays`` of random plus-shaped patches (``PATCH`` order, arms of ``stride``
+    pixels), wholly inside a frame."""
+    dev = layout.device
+    f = torch.randint(0, len(layout), (n,), generator=gen, device=dev)
+    start, w, h = layout[f, 0], layout[f, 1], layout[f, 2]
+    u = stride + (torch.rand(n, generator=gen, device=dev) * (w - 2 * stride)).long().clamp(max=w - 2 * stride - 1)
+    v = stride + (torch.rand(n, generator=gen, device=dev) * (h - 2 * stride)).long().clamp(max=h - 2 * stride - 1)
+    return torch.stack([start + (v + stride * dv) * w + (u + stride * du) for du, dv in PATCH], -1)
+
+
+def planarity_loss(expected: torch.Tensor, colour: torch.Tensor, tau: float, eps: float = 1e-2) -> torch.Tensor:
+    """The planarity prior on patches: ``expected`` n×5 expected depths (``PATCH`` order), ``colour`` n×5×C the
+    patches' image values. Mean over patches of w · (ρ(Δx) + ρ(Δy)) with Δ = (1/z_a + 1/z_b − 2/z_c) · z_c, the
+    second difference of inverse depth relative to the centre's (zero on a plane), ρ the Charbonnier function
+    √(Δ² + ε²) − ε, w = exp(−(|I_right − I_left| + |I_down − I_up|) / tau) (edges are where depth may jump)."""
+    inv = 1.0 / expected.clamp_min(1e-3)
+    zc = expected[:, 0]
+    dx = (inv[:, 1] + inv[:, 2] - 2 * inv[:, 0]) * zc
+    dy = (inv[:, 3] + inv[:, 4] - 2 * inv[:, 0]) * zc
+    rho = lambda t: torch.sqrt(t * t + eps * eps) - eps   # noqa: E731
+    grad = (colour[:, 2] - colour[:, 1]).abs().mean(-1) + (colour[:, 4] - colour[:, 3]).abs().mean(-1)
+    w = torch.exp(-grad / tau)
+    ok = torch.isfinite(dx) & torch.isfinite(dy)
+    return ((w * (rho(dx) + rho(dy)))[ok]).sum() / ok.sum().clamp_min(1)
+
+
 def keypoint_depths(fr: Frames, idx: list[int], cfg: NerfConfig) -> list[tuple[int, np.ndarray, np.ndarray]]:
     """Per frame (i, uv, z-depth) of its map points, points > max_point_distance_m from the camera dropped."""
     out = []
@@ -169,6 +206,8 @@ def train_run(cfg: NerfConfig, fr: Frames, idx: list[int], kps, tf: SceneTransfo
     kr = keypoint_rays(fr, kps, tf, dev)
     sr = keypoint_rays(fr, stereo, tf, dev) if stereo else None
     ns = cfg.stereo_rays_per_step if sr is not None else 0
+    npl = cfg.planarity_patches if cfg.planarity_weight > 0 else 0
+    layout = frame_layout(fr, idx, dev) if npl else None
     check = kr   # the restart check's points: all of the block's depth supervision (with stereo, mostly SGBM's)
     if sr is not None:
         s_sigma = torch.from_numpy(np.concatenate([s for *_, s in stereo]).astype(np.float32)).to(dev)
@@ -190,17 +229,28 @@ def train_run(cfg: NerfConfig, fr: Frames, idx: list[int], kps, tf: SceneTransfo
         pi = torch.randint(0, len(px.o), (cfg.rays_per_step,), generator=gen, device=dev)
         ki = torch.randint(0, len(kr.o), (cfg.depth_rays_per_step,), generator=gen, device=dev)
         si = torch.randint(0, len(sr.o), (ns,), generator=gen, device=dev) if ns else None
-        o = torch.cat([px.o[pi], kr.o[ki]] + ([sr.o[si]] if ns else []))
-        d = torch.cat([px.d[pi], kr.d[ki]] + ([sr.d[si]] if ns else []))
+        qi = patch_rays(layout, npl, gen, cfg.planarity_stride_px).reshape(-1) if npl else None
+        o = torch.cat([px.o[pi], kr.o[ki]] + ([sr.o[si]] if ns else []) + ([px.o[qi]] if npl else []))
+        d = torch.cat([px.d[pi], kr.d[ki]] + ([sr.d[si]] if ns else []) + ([px.d[qi]] if npl else []))
         out = render_rays(field, grid, cfg, o, d, train=True)
         nb, nk = cfg.rays_per_step, cfg.rays_per_step + cfg.depth_rays_per_step
+        nsk = nk + ns
         l_rgb = torch.mean((out["rgb"][:nb] - px.target[pi]) ** 2)
-        ce, l1 = depth_losses({k: out[k][nb:nk] for k in ("edges", "weights", "mids")}, kr.target[ki], cfg)
-        loss = l_rgb + cfg.depth_weight * ce + cfg.depth_l1_weight * l1
+        loss, l1 = l_rgb, torch.full((), math.nan)
+        if nk > nb:   # the map's points (depth_rays_per_step 0: stereo depth alone)
+            ce, l1 = depth_losses({k: out[k][nb:nk] for k in ("edges", "weights", "mids")}, kr.target[ki], cfg)
+            loss = loss + cfg.depth_weight * ce + cfg.depth_l1_weight * l1
         if ns:
-            ce_s, l1_s = depth_losses({k: out[k][nk:] for k in ("edges", "weights", "mids")}, sr.target[si], cfg,
+            ce_s, l1_s = depth_losses({k: out[k][nk:nsk] for k in ("edges", "weights", "mids")}, sr.target[si], cfg,
                                       s_sigma[si])
             loss = loss + cfg.depth_weight * ce_s + cfg.depth_l1_weight * l1_s
+            l1 = l1 if nk > nb else l1_s      # the progress bar's depth error: the map's, else stereo's
+        if npl:
+            w_q, m_q = out["weights"][nsk:], out["mids"][nsk:]
+            expected = (w_q * m_q).sum(-1) / w_q.sum(-1).clamp_min(1e-3)
+            loss = loss + cfg.planarity_weight * planarity_loss(expected.reshape(npl, len(PATCH)),
+                                                                px.target[qi].reshape(npl, len(PATCH), -1),
+                                                                cfg.planarity_edge_tau)
         if "prop_weights" in out:
             loss = loss + cfg.interlevel_weight * interlevel_loss(out["edges"], out["weights"], out["prop_edges"],
                                                                   out["prop_weights"])

@@ -108,6 +108,7 @@ class BagPlayerNode(Node):
         self.p = declare_parameters(self, PARAMS, self._on_parameters, self.diagnostics)
         self.done = Future()
         self.sent = 0
+        self.sent_by_topic: dict[str, int] = {}   # bag topic → messages published (e.g. how many frames went out)
         self.ticks = 0  # timer callbacks run
         self.started_ns: int | None = None  # time.monotonic_ns() when playing began (before opening the first bag)
         self.errors: list[str] = []
@@ -202,6 +203,7 @@ class BagPlayerNode(Node):
             published.add(item.topic)
             clock_ns = item.clock_ns
             self.sent += 1
+            self.sent_by_topic[item.topic] = self.sent_by_topic.get(item.topic, 0) + 1
         self._publish_clock(clock_ns)
         if self._peek() is None:
             self._finish()
