@@ -40,7 +40,7 @@ VARIANTS: dict[str, tuple[dict, str]] = {
     "depth_x5": ({"depth_weight": 1.0, "depth_l1_weight": 1.0}, "5× the weight of every depth term"),
     "stereo_x4": ({"stereo_points_per_frame": 2000, "stereo_rays_per_step": 256},
                   "4× the SGBM points per frame, 2× the stereo rays per step"),
-    "hash_2^15": ({"hash_log2_size": 15}, "4× the hash table per level (1.8 MB per block: over the bags' budget)"),
+    "hash_2^15": ({"hash_log2_size": 15}, "4× the hash table per level (≈ 1.7 MB per block: over the bags' budget)"),
     "distortion": ({"distortion_weight": 0.01}, "mip-NeRF 360 distortion loss 0.01"),
     "tight_sigma": ({"stereo_disparity_sigma_px": 0.1, "depth_sigma_rel": 0.005, "depth_sigma_abs_m": 0.02},
                     "tighter depth priors (stereo 0.1 px, map 0.5 % + 2 cm)"),
@@ -149,6 +149,8 @@ def table(out: Path, bag: Path, steps: int, mp: dict, cmd: str) -> str:
         if not p.is_file():
             continue
         r = json.loads(p.read_text())
+        if r.get("source"):   # trained and scored by the CLI verbs with the same config, before this script
+            name += " †"
         if "le20_median_m" in r:
             if r["abandoned"]:   # the restart check gave up on a block: the others' frames only
                 what += f" — **{', '.join(r['abandoned'])} abandoned** (keypoint depth error ≥ threshold)"
@@ -177,6 +179,9 @@ def table(out: Path, bag: Path, steps: int, mp: dict, cmd: str) -> str:
         f"{100 * mp['over_1m']:.1f} % — supervised with σ = 1 % · z + 3 cm.", "",
         "| variant | what it changes | ≤ 20 m median abs | ≤ 10 m within 15 cm | ≤ 20 m coverage | ≤ 40 m median rel | "
         "PSNR | training |", "|---|---|---:|---:|---:|---:|---:|---:|", *rows, "",
+        *(["† trained and scored by `icdc train-nerf --steps N --holdout-every 10 --config CFG` and `icdc eval-depth` "
+           "with the same config, the same day, before this script ran them (the library calls it makes)", ""]
+          if any("†" in row for row in rows) else []),
         "At the SGBM points the first block was supervised with (medians, metres; true depth range): |stereo − truth| "
         "/ |NeRF − stereo| / |NeRF − truth|", "",
         "| variant | 0–5 m | 5–10 m | 10–20 m |", "|---|---|---|---|", *fits, ""])
