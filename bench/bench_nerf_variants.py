@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -132,7 +131,6 @@ def run_variant(name: str, bag: Path, map_dir: Path, steps: int, out: Path) -> d
     res = {"variant": name, "overrides": over, "steps": steps, "train_s": t_train, "abandoned": abandoned,
            "keypoint_error_m": [m.get("keypoint_error_m") for m in mans]}
     if len(abandoned) < len(mans):
-        shutil.rmtree(vdir / "eval", ignore_errors=True)
         rep = evaluate(vdir / "nerf", bag, vdir / "eval")
         s = rep["summary"]["all"]
         res.update(le20_median_m=s["crossing_le20m"]["median_abs_m"], le10_within_15cm=s["crossing_le10m"]["within_15cm"],

@@ -142,9 +142,14 @@ def depth_losses(out: dict, z: torch.Tensor, cfg: NerfConfig,
     ok = mass.squeeze(1) > 1e-3
     ce = -(g / mass.clamp_min(1e-9) * torch.log(w + 1e-6)).sum(-1)
     ce = (ce * ok).sum() / ok.sum().clamp_min(1)
-    expected = (w * out["mids"]).sum(-1) / w.sum(-1).clamp_min(1e-3)
-    l1 = ((expected - z).abs() / z).mean()
+    l1 = ((expected_depth(w, out["mids"]) - z).abs() / z).mean()
     return ce, l1
+
+
+def expected_depth(w: torch.Tensor, mids: torch.Tensor) -> torch.Tensor:
+    """Weight-averaged sample depth of each ray (R×K weights and interval midpoints → R), the training losses'
+    differentiable depth (rays with almost no weight are averaged over at least 1e-3 of it)."""
+    return (w * mids).sum(-1) / w.sum(-1).clamp_min(1e-3)
 
 
 def keypoint_error(field, grid, cfg, kr: RaySet, n: int = 2000, seed: int = 0) -> tuple[float, float]:
@@ -246,8 +251,7 @@ def train_run(cfg: NerfConfig, fr: Frames, idx: list[int], kps, tf: SceneTransfo
             loss = loss + cfg.depth_weight * ce_s + cfg.depth_l1_weight * l1_s
             l1 = l1 if nk > nb else l1_s      # the progress bar's depth error: the map's, else stereo's
         if npl:
-            w_q, m_q = out["weights"][nsk:], out["mids"][nsk:]
-            expected = (w_q * m_q).sum(-1) / w_q.sum(-1).clamp_min(1e-3)
+            expected = expected_depth(out["weights"][nsk:], out["mids"][nsk:])
             loss = loss + cfg.planarity_weight * planarity_loss(expected.reshape(npl, len(PATCH)),
                                                                 px.target[qi].reshape(npl, len(PATCH), -1),
                                                                 cfg.planarity_edge_tau)

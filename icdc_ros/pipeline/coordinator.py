@@ -87,13 +87,13 @@ class Coordinator:
         pass
 
     def _tick_stream(self) -> None:
+        if not self.player.done.done():
+            return
         rendered = sum(r.rendered for r in self.renderers)
         # the frames the player published with a pose (not the recorder's count: at the player's end the last
         # frames may still wait in the subscribers' queues, and a stream ended on those counts loses them)
         published = sum(n for t, n in self.player.sent_by_topic.items() if t.endswith("/camera/image_raw"))
         posed = published - self.player.player.poses_missing if self.player.player else 0
-        if not self.player.done.done():
-            return
         if "player done" not in [e["event"] for e in self.events]:
             self.event("player done", frames=self.rec.frames, messages=self.player.sent)
         key = ("stream", rendered, self.gen.frames_in, self.loc.localized)
