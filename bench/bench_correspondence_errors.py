@@ -268,6 +268,18 @@ def select_pairs(places: list, max_pairs: int) -> list:
     return out
 
 
+def rerun_against_masks(items: list, n: int, runs: list[tuple]) -> tuple[int, int]:
+    """Re-runs each (source, mask key) of ``runs`` on the first ``n`` pairs: the matches the sources keep in all,
+    and by how many they differ in all from the counts the pairs' recorded masks keep."""
+    total, diff = 0, 0
+    for (_, fi, fj), feats in items[:n]:
+        for src, key in runs:
+            a, b = len(src.correspond(fi, fj).matches), int((~feats.f[key]).sum())
+            total, diff = total + a, diff + abs(a - b)
+            logger.info("check %s → %s, %s: re-run %d / mask %d", fi.name, fj.name, key, a, b)
+    return total, diff
+
+
 def check_equivalence(items: list, srcs: dict, places: list, depth_dir: Path, n: int) -> str:
     """Re-runs two filters as sources on the first ``n`` pairs and compares their match counts with the masks."""
     from icdc_ros.correspondence.sources import FileDepth
@@ -279,13 +291,8 @@ def check_equivalence(items: list, srcs: dict, places: list, depth_dir: Path, n:
     render = srcs[next(k for k in srcs if "edge filter" in k)](2.0, 0.15)
     rerun_full = srcs["NeRF depth"](2.0, 0.15)
     rerun_full.by_place = {p.name: DenseDepthSource("nerf", full, 2.0, 0.15) for p in places}
-    diff, total = 0, 0
-    for (_, fi, fj), feats in items[:n]:
-        a = len(render.correspond(fi, fj).matches), int((~feats.f[f"edge_render_{EDGE_RATIO:g}"]).sum())
-        b = len(rerun_full.correspond(fi, fj).matches), int((~feats.f[f"edge_full_{ratio:g}"]).sum())
-        diff, total = diff + abs(a[0] - a[1]) + abs(b[0] - b[1]), total + a[0] + b[0]
-        logger.info("check %s → %s: render-scale %g re-run %d / mask %d; upsampled %g re-run %d / mask %d",
-                    fi.name, fj.name, EDGE_RATIO, *a, ratio, *b)
+    total, diff = rerun_against_masks(items, n, [(render, f"edge_render_{EDGE_RATIO:g}"),
+                                                 (rerun_full, f"edge_full_{ratio:g}")])
     return (f"Check: on the first {n} pairs, re-running the source with edge ratio {EDGE_RATIO:g} at render scale "
             f"(`sources()`'s edge-filter row) and with edge ratio {ratio:g} on the upsampled depth keeps {total} "
             + ("matches, exactly the masks' counts." if diff == 0 else f"matches, the masks {diff} more or fewer."))
@@ -471,10 +478,7 @@ def check_agreement(items: list, places: list, depth_dir: Path, agree: FileAgree
     src = sources(places, depth_dir)["NeRF depth"](2.0, 0.15)
     src.by_place = {p.name: DenseDepthSource("nerf", FileDepth(depth_dir), 2.0, 0.15, agree=agree, agree_m=tol,
                                              agree_rel=rel, agree_need=need) for p in places}
-    diff, total = 0, 0
-    for (_, fi, fj), feats in items[:n]:
-        a = len(src.correspond(fi, fj).matches), int((~feats.f[f"agree_{tol:g}_{rel:g}_{need}"]).sum())
-        diff, total = diff + abs(a[0] - a[1]), total + a[0]
+    total, diff = rerun_against_masks(items, n, [(src, f"agree_{tol:g}_{rel:g}_{need}")])
     return (f"Check: on the first {n} pairs, re-running the source with the agreement test "
             f"({agreement_name(tol, rel, need)}) keeps {total} matches, "
             + ("exactly the mask's count." if diff == 0 else f"the mask {diff} more or fewer."))

@@ -25,6 +25,7 @@ import numpy as np
 
 from icdc_ros.data import bagio
 from icdc_ros.evaluation.nerf_depth import evaluate, truth_depths
+from icdc_ros.geometry.poses import camera_depths
 from icdc_ros.nerf.config import NerfConfig, threads_from_env
 from icdc_ros.nerf.inputs import find_model, read_map_observations
 from icdc_ros.nerf.train import train
@@ -53,6 +54,10 @@ VARIANTS: dict[str, tuple[dict, str]] = {
                "no map-point depth rays (stereo depth alone)"),
     "no_map_planarity_1": ({"depth_rays_per_step": 0, "planarity_weight": 1.0, "keypoint_error_threshold_m": 5.0},
                            "no map-point rays + planarity prior 1.0"),
+    "no_2view": ({"stereo_consistency_px": 0.0},
+                 "filtered SGBM without the two-view check (more night pixels supervised, more of them off)"),
+    "no_2view_planarity_5": ({"stereo_consistency_px": 0.0, "planarity_weight": 5.0},
+                             "no two-view check + planarity prior 5.0"),
 }
 
 
@@ -67,7 +72,7 @@ def map_point_quality(map_dir: Path, bag: Path) -> dict:
             continue
         uv, X, T = obs[n]
         D = truth[bagio.parse_frame_identity(n)[2]]
-        z = ((X - T[:3, 3]) @ T[:3, :3])[:, 2]
+        z = camera_depths(T, X)
         ui = np.round(uv).astype(int)
         ok = (ui[:, 0] >= 0) & (ui[:, 1] >= 0) & (ui[:, 0] < D.shape[1]) & (ui[:, 1] < D.shape[0])
         d = D[ui[ok, 1], ui[ok, 0]]

@@ -61,6 +61,29 @@ def test_depth_dir_equals_truth_and_rescales(frames, tmp_path):
     assert missing.correspond(frames_b, frames[1]).reason.startswith("no depth")
 
 
+
+def test_each_frame_is_rendered_once_for_all_its_pairs_within_the_cache(frames):
+    """The source keeps the image-grid depth of the ``cache`` most recently used frames: a frame in several
+    pairs costs one depth call (a render in the node), a frame with no depth too, and the oldest frame drops out."""
+    calls = []
+
+    def depth(frame):
+        calls.append(frame.name)
+        return None if frame is frames[3] else truth_depth(frame)
+
+    src = DenseDepthSource("truth", depth, cache=3)
+    first = src.correspond(frames[0], frames[1])
+    again = src.correspond(frames[0], frames[2])
+    assert calls == [frames[0].name, frames[1].name, frames[2].name] and len(first.matches) > 1000
+    np.testing.assert_array_equal(again.matches, DenseDepthSource("truth", truth_depth).correspond(frames[0], frames[2]).matches)
+    assert src.correspond(frames[3], frames[0]).reason == f"no depth for {frames[3].name}"
+    assert src.correspond(frames[3], frames[2]).reason.startswith("no depth") and calls.count(frames[3].name) == 1
+    # frames[3] was the fourth frame: it evicted the least recently used, frames[1], which is asked for again;
+    # frames[2], used since, is not
+    src.correspond(frames[1], frames[2])
+    assert calls.count(frames[1].name) == 2 and calls.count(frames[2].name) == 1
+    assert len(src._image_cache) == 3
+
 def test_nerf_source_through_the_renderer_contract(frames):
     calls = []
 

@@ -271,7 +271,9 @@ def upsample_depth(depth: np.ndarray, depth_cam: PinholeCamera, cam: PinholeCame
 
 
 class DenseDepthSource:
-    """Dense iCDC correspondences from a depth source (loop test α px, depth test β m); depth cached per frame.
+    """Dense iCDC correspondences from a depth source (loop test α px, depth test β m). Each frame's depth on its
+    image's grid is cached (the ``cache`` most recent frames): a frame is rendered and upsampled once for all
+    the pairs it is in; the render-scale depth (:meth:`depth`) is not kept.
 
     The α rule: a depth at another scale than the image (a render at ``render_scale``) is first upsampled to
     the image's resolution (:func:`upsample_depth`), so both tests run on the image's pixel grid, α counts
@@ -290,33 +292,33 @@ class DenseDepthSource:
         self.agree, self.agree_m, self.agree_rel, self.agree_need = agree, agree_m, agree_rel, agree_need
         if agree is not None and (agree_m < 0 or agree_rel < 0 or agree_need < 1):
             raise InputError(f"agreement: tolerance must be ≥ 0 and need ≥ 1 (got {agree_m} m, {agree_rel}, {agree_need})")
-        self._cache: OrderedDict[str, tuple | None] = OrderedDict()
-        self._image_cache: OrderedDict[str, np.ndarray] = OrderedDict()
+        self._image_cache: OrderedDict[str, np.ndarray | None] = OrderedDict()
         self._cache_size = cache
 
     def depth(self, frame: Frame):
-        if frame.name not in self._cache:
-            d = self.depth_fn(frame)
-            if d is not None and d[0] is not None and self.edge_ratio:
-                d = (drop_depth_edges(np.asarray(d[0]), self.edge_ratio), d[1])
-            self._cache[frame.name] = d
-            if len(self._cache) > self._cache_size:
-                self._cache.popitem(last=False)
-        return self._cache[frame.name]
+        """(depth, its camera) as the depth function gives it (render scale, after the edge filter), or None;
+        computed anew on every call."""
+        d = self.depth_fn(frame)
+        if d is not None and d[0] is not None and self.edge_ratio:
+            d = (drop_depth_edges(np.asarray(d[0]), self.edge_ratio), d[1])
+        return d
 
     def image_depth(self, frame: Frame) -> np.ndarray | None:
-        """The frame's depth on its image's pixel grid (upsampled, after the agreement test when ``agree``)."""
+        """The frame's depth on its image's pixel grid (upsampled, after the agreement test when ``agree``);
+        None where the depth function has none (remembered too)."""
         if frame.name not in self._image_cache:
             d = self.depth(frame)
-            if d is None or d[0] is None:
-                return None
-            D = upsample_depth(np.asarray(d[0]), d[1], frame.camera)
-            if self.agree is not None:
-                others = [upsample_depth(np.asarray(o), c, frame.camera) for o, c in self.agree(frame, d[1])]
-                D = agreeing(D, others, self.agree_m, self.agree_rel, self.agree_need)
+            D = None
+            if d is not None and d[0] is not None:
+                D = upsample_depth(np.asarray(d[0]), d[1], frame.camera)
+                if self.agree is not None:
+                    others = [upsample_depth(np.asarray(o), c, frame.camera) for o, c in self.agree(frame, d[1])]
+                    D = agreeing(D, others, self.agree_m, self.agree_rel, self.agree_need)
             self._image_cache[frame.name] = D
             if len(self._image_cache) > self._cache_size:
                 self._image_cache.popitem(last=False)
+        else:
+            self._image_cache.move_to_end(frame.name)
         return self._image_cache[frame.name]
 
     def correspond(self, fi: Frame, fj: Frame) -> PairResult:

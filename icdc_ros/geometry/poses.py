@@ -85,6 +85,11 @@ def transform_points(T: np.ndarray, X: np.ndarray) -> np.ndarray:
     return X @ T[:3, :3].T + T[:3, 3]
 
 
+def camera_depths(T_w_c: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """z-depth (along the optical axis) of N×3 world points ``X`` in the camera at pose ``T_w_c``."""
+    return ((np.asarray(X, dtype=np.float64) - T_w_c[:3, 3]) @ T_w_c[:3, :3])[:, 2]
+
+
 def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
     """Angle of rotation matrix/matrices in degrees (numerically safe)."""
     tr = np.trace(np.asarray(R), axis1=-2, axis2=-1)

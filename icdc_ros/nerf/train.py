@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from icdc_ros.geometry.poses import camera_center
+from icdc_ros.geometry.poses import camera_center, camera_depths
 from icdc_ros.nerf import manifest as mf
 from icdc_ros.nerf.blocks import Block, make_blocks
 from icdc_ros.nerf.config import NerfConfig, device, sha256_json, threads_from_env
@@ -110,7 +110,7 @@ def keypoint_depths(fr: Frames, idx: list[int], cfg: NerfConfig) -> list[tuple[i
         uv, X = fr.obs[i]
         T = fr.T_w_c[i]
         keep = drop_far_points(X, np.broadcast_to(T[:3, 3], X.shape), cfg.max_point_distance_m)
-        z = ((X - T[:3, 3]) @ T[:3, :3])[:, 2]
+        z = camera_depths(T, X)
         keep &= (z > cfg.near_m) & fr.cameras[i].in_image(uv)
         if keep.any():
             out.append((i, uv[keep], z[keep]))
