@@ -147,11 +147,13 @@ def run_variant(name: str, bag: Path, map_dir: Path, steps: int, out: Path) -> d
 
 def table(out: Path, bag: Path, steps: int, mp: dict, cmd: str) -> str:
     rows = []
+    written = []
     for name, (over, what) in VARIANTS.items():
         p = out / name / "result.json"
         if not p.is_file():
             continue
         r = json.loads(p.read_text())
+        written.append(datetime.datetime.fromtimestamp(p.stat().st_mtime, datetime.timezone.utc))
         if r.get("source"):   # trained and scored by the CLI verbs with the same config, before this script
             name += " †"
         if "le20_median_m" in r:
@@ -174,7 +176,9 @@ def table(out: Path, bag: Path, steps: int, mp: dict, cmd: str) -> str:
     return "\n".join([
         f"# NeRF depth per training variant: {traj}, {steps} steps per block", "",
         f"Command: `{cmd}`  ",
-        f"Machine: {cpu_model()}; {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC.", "",
+        f"Machine: {cpu_model()}; written {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC"
+        + (f", the results measured {min(written):%Y-%m-%d %H:%M} – {max(written):%Y-%m-%d %H:%M} UTC (their "
+           "result.json files)." if written else "."), "",
         "Every variant: `config/nerf_sample.json` plus its overrides, the same blocks, map and held-out frames (every "
         "10th); depth = the 0.5 crossing at the map's poses against the truth (`icdc eval-depth`).", "",
         f"The map's points in {traj}'s cam0 frames against the truth at their pixel (≤ 20 m): {mp['points']} points, "
@@ -183,7 +187,7 @@ def table(out: Path, bag: Path, steps: int, mp: dict, cmd: str) -> str:
         "| variant | what it changes | ≤ 20 m median abs | ≤ 10 m within 15 cm | ≤ 20 m coverage | ≤ 40 m median rel | "
         "PSNR | training |", "|---|---|---:|---:|---:|---:|---:|---:|", *rows, "",
         *(["† trained and scored by `icdc train-nerf --steps N --holdout-every 10 --config CFG` and `icdc eval-depth` "
-           "with the same config, the same day, before this script ran them (the library calls it makes)", ""]
+           "with the same config before this script ran them (the library calls it makes)", ""]
           if any("†" in row for row in rows) else []),
         "At the SGBM points the first block was supervised with (medians, metres; true depth range): |stereo − truth| "
         "/ |NeRF − stereo| / |NeRF − truth|", "",
