@@ -165,8 +165,8 @@ def pair_features(fi, fj, nerf, dense: DenseDepthSource, agree: FileAgree | None
     posed = dense_correspondences(Di, Dj, fi.camera.K, fj.camera.K, Ti, Tj).matches
     rel = relative_pose(Ti, Tj)
     xi, yi = np.rint(m[:, 0]).astype(int), np.rint(m[:, 1]).astype(int)
-    (ri, ci), (rj, cj) = dense.depth(fi), dense.depth(fj)
-    Ui, Uj = upsample_depth(np.asarray(ri), ci, fi.camera), upsample_depth(np.asarray(rj), cj, fj.camera)
+    (ri, ci), (rj, cj) = dense.depth(fi), dense.depth(fj)   # render scale, for the render-scale filters below
+    Ui, Uj = dense.image_depth(fi), dense.image_depth(fj)     # upsampled: cached by nerf.correspond above
     d_nerf, d_true = Ui[yi, xi].astype(np.float64), Di[yi, xi].astype(np.float64)
     gy, gx = np.gradient(np.log(np.where(Ui > 0, Ui, np.nan)))
     grad = np.hypot(gx, gy)

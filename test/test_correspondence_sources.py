@@ -61,7 +61,6 @@ def test_depth_dir_equals_truth_and_rescales(frames, tmp_path):
     assert missing.correspond(frames_b, frames[1]).reason.startswith("no depth")
 
 
-
 def test_each_frame_is_rendered_once_for_all_its_pairs_within_the_cache(frames):
     """The source keeps the image-grid depth of the ``cache`` most recently used frames: a frame in several
     pairs costs one depth call (a render in the node), a frame with no depth too, and the oldest frame drops out."""
@@ -83,6 +82,7 @@ def test_each_frame_is_rendered_once_for_all_its_pairs_within_the_cache(frames):
     src.correspond(frames[1], frames[2])
     assert calls.count(frames[1].name) == 2 and calls.count(frames[2].name) == 1
     assert len(src._image_cache) == 3
+
 
 def test_nerf_source_through_the_renderer_contract(frames):
     calls = []

@@ -43,11 +43,11 @@ def test_invert_relative_and_transform():
     np.testing.assert_allclose(g.invert(batch)[1], g.invert(Tb))
 
 
-
 def test_camera_depths_is_the_z_of_the_points_in_the_camera():
     T = random_pose()
     X_c = np.array([[0.0, 0.0, 4.0], [1.0, -1.0, 7.5], [-2.0, 0.5, 0.25]])
     np.testing.assert_allclose(g.camera_depths(T, g.transform_points(T, X_c)), X_c[:, 2], atol=1e-9)
+
 
 def test_angular_errors():
     R = Rotation.from_euler("y", 7, degrees=True).as_matrix()
