@@ -9,19 +9,42 @@ import pytest
 from icdc_ros.experiment.jobs import method_cost, partition
 
 
-def test_partition_balances_and_keeps_every_method_once():
+def test_partition_balances_and_keeps_every_run_once():
+    from icdc_ros.experiment.jobs import split_methods, unit_cost, units_of
+
     methods = ["r2d2_default", "r2d2_homography", "r2d2_sparse", "r2d2_icdc", "r2d2_oracle"]
     groups = partition(methods, 2, 3)
-    assert len(groups) == 2 and sorted(m for g in groups for m in g) == sorted(methods)
-    loads = [sum(method_cost(m, 3) for m in g) for g in groups]
-    assert max(loads) - min(loads) <= max(method_cost(m, 3) for m in methods)
-    # each group keeps the given order; the heaviest method (iCDC renders depth too) never shares with all others
-    for g in groups:
-        assert g == [m for m in methods if m in g]
+    runs = sorted((m, s) for g in groups for m, its in g for s in its)
+    assert len(groups) == 2 and runs == sorted((m, s) for m in methods for s in range(3))  # every run exactly once
+    loads = [sum(unit_cost((m, its), 3) for m, its in g) for g in groups]
+    assert max(loads) - min(loads) <= max(unit_cost(u, 3) for u in units_of(methods, 3))
+    for g in groups:   # each group keeps the given order, one entry per method, seeds ascending
+        assert [m for m, _ in g] == [m for m in methods if m in dict(g)]
+        assert all(list(its) == sorted(its) for _, its in g)
+    # the official weights' seeds share one extraction: never split; a trained method's seeds may be
+    assert [dict(g)["r2d2_default"] for g in groups if "r2d2_default" in dict(g)] == [(0, 1, 2)]
+    assert "r2d2_default" not in split_methods(groups)
     assert method_cost("r2d2_icdc", 3) > method_cost("r2d2_oracle", 3) > method_cost("r2d2_default", 3)
-    # more jobs than methods: one method a job, no empty group
-    assert sorted(map(tuple, partition(["r2d2_default", "r2d2_icdc"], 8, 1))) == [("r2d2_default",), ("r2d2_icdc",)]
-    assert partition(methods, 1, 3) == [methods]
+    # one trained method, three seeds, two jobs: both workers train it, and its training set is built first
+    one = partition(["r2d2_icdc"], 2, 3)
+    assert sorted(s for g in one for _, its in g for s in its) == [0, 1, 2] and len(one) == 2
+    assert split_methods(one) == ["r2d2_icdc"]
+    # more jobs than runs: one run a job, no empty group
+    assert sorted(partition(["r2d2_default", "r2d2_icdc"], 8, 1)) == [[("r2d2_default", (0,))], [("r2d2_icdc", (0,))]]
+    assert partition(methods, 1, 3) == [[(m, (0, 1, 2)) for m in methods]]
+
+
+def test_runs_are_parsed_and_checked():
+    from icdc_ros.experiment.jobs import parse_runs, runs_arg
+    from icdc_ros.utils import InputError
+
+    methods = ["r2d2_default", "r2d2_icdc"]
+    assert parse_runs(None, methods, 3) is None
+    assert parse_runs(["r2d2_icdc:2,0", "r2d2_default:1"], methods, 3) == {"r2d2_icdc": {0, 2}, "r2d2_default": {1}}
+    assert parse_runs(runs_arg([("r2d2_icdc", (1, 2))]), methods, 3) == {"r2d2_icdc": {1, 2}}
+    for bad in ("r2d2_icdc", "r2d2_icdc:", "r2d2_icdc:x", "r2d2_oracle:0", "r2d2_icdc:3", "r2d2_icdc:-1"):
+        with pytest.raises(InputError, match="--runs"):
+            parse_runs([bad], methods, 3)
 
 
 def test_jobs_refused_below_one(synth_split_dir, tmp_path):
@@ -49,8 +72,9 @@ def test_assembling_lists_unfinished_methods_as_pending(synth_split_dir, tmp_pat
 
 @pytest.mark.timeout(600)
 def test_two_jobs_end_to_end(synth_split_dir, r2d2_weights, tmp_path):
-    """Two workers (one method each) on one run directory: both ran (their own logs and stage times), the
-    parent's report is complete and every number is its worker's benchmark file."""
+    """Two workers on one run directory, the trained method's two seeds one in each: both ran and trained (their
+    own logs and stage times), the parent built the shared training set first, the parent's report is complete
+    and every number is its worker's benchmark file."""
     from icdc_ros.cli import main
 
     out = tmp_path / "exp"
@@ -64,7 +88,8 @@ def test_two_jobs_end_to_end(synth_split_dir, r2d2_weights, tmp_path):
     for k in (0, 1):
         assert "experiment:" in (out / "logs" / f"job{k}.log").read_text()
     timings = [json.loads(f.read_text()) for f in (out / "timings").glob("*.json")]  # one file per process
-    assert len(timings) >= 2 and sum("train_s" in t for t in timings) == 1  # the homography worker trained
+    assert len(timings) >= 3 and sum("train_s" in t for t in timings) == 2  # both workers trained a homography seed
+    assert sum("correspondences_s" in t for t in timings) == 1  # its training set was built once (by the parent)
     assert set(rep["timings_s"]) >= {"train_s", "benchmark_s", "correspondences_s"}
     for m in methods:
         per_seed = [100 * json.loads((out / "bench" / m / f"seed{s}" / "relative" / "results.json").read_text())
@@ -111,10 +136,11 @@ def test_worker_argv_carries_every_setting():
                            "--silk-steps", "8", "--batch", "3", "--crop", "96", "--lr", "0.001", "--sampler", "ours",
                            "--poses", "bag", "--max-keypoints", "300", "--keypoint-rule", "thresholds",
                            "--r2d2-options", '{"min_size": 32}', "--bench-poses", "map", "--jobs", "2"])
-    argv = worker_argv(parent, ["r2d2_icdc"], 1)
+    argv = worker_argv(parent, [("r2d2_icdc", (0, 1))], 1)
     assert argv[1:4] == ["-m", "icdc_ros", "experiment"]
     worker = p.parse_args(argv[4:])
-    own = {"methods", "jobs", "threads", "resume"}
+    own = {"methods", "runs", "jobs", "threads", "resume"}
     assert {k: v for k, v in vars(worker).items() if k not in own} == \
         {k: v for k, v in vars(parent).items() if k not in own}
-    assert worker.methods == ["r2d2_icdc"] and worker.jobs == 1 and worker.threads == 1 and worker.resume
+    assert worker.methods == ["r2d2_icdc"] and worker.runs == ["r2d2_icdc:0,1"]
+    assert worker.jobs == 1 and worker.threads == 1 and worker.resume

@@ -7,8 +7,8 @@ import time
 from pathlib import Path
 
 from icdc_ros.experiment.config import METHODS, ExperimentConfig
-from icdc_ros.experiment.jobs import partition, run_workers
-from icdc_ros.experiment.orchestrate import Experiment
+from icdc_ros.experiment.jobs import parse_runs, partition, run_workers, split_methods
+from icdc_ros.experiment.orchestrate import Experiment, finished_seeds
 from icdc_ros.features.registry import KEYPOINT_RULES
 from icdc_ros.features.weights import WEIGHTS_HELP
 from icdc_ros.utils import InputError, check_output_path, logger, write_output_marker
@@ -43,8 +43,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bench-poses", default=d.bench_poses, choices=("auto", "truth", "map"))
     p.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default)")
     p.add_argument("--jobs", type=int, default=1,
-                   help="worker processes sharing the run directory, the methods split between them (on a small CPU, "
-                        "N one-thread workers beat one N-thread process; icdc_ros/experiment/jobs.py)")
+                   help="worker processes sharing the run directory, the runs (method × seed) split between them (on "
+                        "a small CPU, N one-thread workers beat one N-thread process; icdc_ros/experiment/jobs.py)")
+    p.add_argument("--runs", nargs="+", default=None, metavar="METHOD:SEEDS",
+                   help="only these runs of --methods × --seeds, e.g. r2d2_icdc:1,2 (a --jobs worker's share; the "
+                        "report covers every finished run of the directory)")
     p.add_argument("--report-only", action="store_true",
                    help="write the report of an existing run directory from its finished stages, computing nothing "
                         "(e.g. while its --jobs workers still run); unfinished methods are listed as pending")
@@ -94,12 +97,13 @@ def run(args: argparse.Namespace) -> int:
     write_output_marker(out, "experiment")
     t0 = time.time()
     exp = Experiment(bags, out, cfg, root)
-    groups = partition(exp.methods, args.jobs, args.seeds) if exp.methods and not args.report_only else []
+    runs = parse_runs(args.runs, exp.methods, args.seeds)
+    groups = partition(exp.methods, args.jobs, args.seeds) if exp.methods and not (args.report_only or runs) else []
     failed = False
     if len(groups) > 1:
-        exp.shared_stages()
+        exp.shared_stages(split_methods(groups))
         failed = any(run_workers(args, groups, out))
-    report = exp.run(only_finished=len(groups) > 1 or args.report_only, t0=t0)
+    report = exp.run(only_finished=len(groups) > 1 or args.report_only, t0=t0, share=runs)
     if args.report_only:
         logger.info("experiment → %s/report.md: %s", out, "complete" if report["complete"] else "some methods pending")
         return 0
@@ -107,4 +111,6 @@ def run(args: argparse.Namespace) -> int:
     if "r2d2_default" in cfg.methods and "r2d2_default" in exp.unavailable:
         logger.error("r2d2_default could not run: %s", exp.unavailable["r2d2_default"])
         return 1
+    if runs is not None:  # a worker's share: done when each of its runs is
+        return 0 if all(set(its) <= set(finished_seeds(out, m, args.seeds)) for m, its in runs.items()) else 1
     return 1 if failed or not report["complete"] else 0

@@ -51,4 +51,4 @@ class ExperimentConfig:
     r2d2_options: dict = field(default_factory=lambda: {"min_size": 64})  # pyramid down to 64 px (calibrated with the sample)
     bench_poses: str = "auto"              # truth | map | auto (truth when the bags have it)
     threads: int = 0                       # torch intra-op threads (0: leave as is)
-    jobs: int = 1                          # worker processes the methods were split over (experiment/jobs.py)
+    jobs: int = 1                          # worker processes the runs (method × seed) were split over (experiment/jobs.py)

@@ -1,4 +1,4 @@
-"""``icdc experiment --jobs N``: the methods split over N worker processes that share the run directory.
+"""``icdc experiment --jobs N``: the runs (method × seed) split over N worker processes that share the run directory.
 
 On a small CPU, N one-thread processes do more work per second than one process with N threads (AMD
 EPYC, 2 cores: about 1.1× on R2D2 extraction and 1.3× on training, side by side; docs/experiment_protocol.md
@@ -6,14 +6,17 @@ EPYC, 2 cores: about 1.1× on R2D2 extraction and 1.3× on training, side by sid
 experiment is already a file of its own (``orchestrate.Experiment``), so workers only have to own
 disjoint stages:
 
-- a method's stages (its dataset, its trainings, its benchmarks) belong to the one worker it is given;
-  every method has its own training source, so no two workers write one dataset;
-- the stages several methods share (the refined maps) run here, before the workers start;
+- the unit of work is one trained run (a method's seed: its training and its benchmarks); the official
+  weights' seeds are one unit (they share one feature extraction). So one method's seeds can go to several
+  workers (``--methods r2d2_icdc --seeds 3 --jobs 2``);
+- the stages several units share run here, before the workers start: the refined maps, and the training
+  set (with its rendered depth) of every method whose seeds more than one worker runs;
 - each worker records its stage times in its own ``timings/<pid>.json``; the report sums them.
 
-The workers are ``icdc experiment --resume --jobs 1 --methods <its group>`` on the same run directory,
-their logs in ``RUN_DIR/logs/job<k>.log``; when every worker has ended, this process assembles the report
-from the cached stages (a method a worker did not finish is listed as pending, and ``--resume`` continues).
+The workers are ``icdc experiment --resume --jobs 1 --methods <its methods> --runs <method:seeds>…`` on the
+same run directory, their logs in ``RUN_DIR/logs/job<k>.log``; when every worker has ended, this process
+assembles the report from the cached stages (a run a worker did not finish is listed as pending, and
+``--resume`` continues).
 """
 from __future__ import annotations
 
@@ -25,11 +28,13 @@ from pathlib import Path
 
 from icdc_ros.experiment.config import METHODS
 from icdc_ros.experiment.orchestrate import finished_seeds
-from icdc_ros.utils import logger
+from icdc_ros.utils import InputError, logger
 
-# Relative cost of a method, for balancing the groups (measured on the sample: a benchmark of one seed
+# Relative cost of a unit, for balancing the groups (measured on the sample: a benchmark of one seed
 # ≈ a third of a training run; the default's seeds share one feature extraction; iCDC also renders depth)
 _COST_TRAINED, _COST_DEFAULT, _COST_RENDER = 3.0, 1.0, 1.0
+
+Unit = tuple[str, tuple[int, ...]]   # a method and the seeds of it one worker runs
 
 
 def method_cost(method: str, seeds: int) -> float:
@@ -39,30 +44,84 @@ def method_cost(method: str, seeds: int) -> float:
     return _COST_TRAINED * seeds + (_COST_RENDER if m.source == "icdc" else 0.0)
 
 
-def partition(methods: list[str], jobs: int, seeds: int) -> list[list[str]]:
-    """``methods`` in ≤ ``jobs`` groups of near-equal cost (longest first, each to the lightest group); each
-    group keeps the methods in their given order. No group is empty."""
-    jobs = max(1, min(jobs, len(methods)))
-    groups: list[list[str]] = [[] for _ in range(jobs)]
+def units_of(methods: list[str], seeds: int) -> list[Unit]:
+    """The work in units: each trained method's seeds one by one, the official weights' seeds as one."""
+    units: list[Unit] = []
+    for m in methods:
+        if METHODS[m].source is None:
+            units.append((m, tuple(range(seeds))))
+        else:
+            units += [(m, (s,)) for s in range(seeds)]
+    return units
+
+
+def unit_cost(unit: Unit, seeds: int) -> float:
+    method, its = unit
+    if METHODS[method].source is None:
+        return method_cost(method, seeds)
+    return _COST_TRAINED * len(its) + (_COST_RENDER if METHODS[method].source == "icdc" and 0 in its else 0.0)
+
+
+def partition(methods: list[str], jobs: int, seeds: int) -> list[list[Unit]]:
+    """The runs of ``methods`` × ``seeds`` in ≤ ``jobs`` groups of near-equal cost (longest unit first, each to
+    the lightest group); a group lists its methods in their given order, each with its seeds ascending. No
+    group is empty; every run is in exactly one group."""
+    units = units_of(methods, seeds)
+    jobs = max(1, min(jobs, len(units)))
+    groups: list[dict[str, list[int]]] = [{} for _ in range(jobs)]
     load = [0.0] * jobs
-    for m in sorted(methods, key=lambda m: -method_cost(m, seeds)):
+    for u in sorted(units, key=lambda u: -unit_cost(u, seeds)):   # stable: ties keep the given order
         k = min(range(jobs), key=lambda i: (load[i], i))
-        groups[k].append(m)
-        load[k] += method_cost(m, seeds)
-    order = {m: i for i, m in enumerate(methods)}
-    return [sorted(g, key=order.__getitem__) for g in groups if g]
+        groups[k].setdefault(u[0], []).extend(u[1])
+        load[k] += unit_cost(u, seeds)
+    return [[(m, tuple(sorted(g[m]))) for m in methods if m in g] for g in groups if g]
 
 
-def worker_argv(args, methods: list[str], threads: int) -> list[str]:
+def split_methods(groups: list[list[Unit]]) -> list[str]:
+    """The methods whose seeds more than one group runs (their training set is built before the workers)."""
+    owners: dict[str, int] = {}
+    for g in groups:
+        for m, _ in g:
+            owners[m] = owners.get(m, 0) + 1
+    return [m for m, n in owners.items() if n > 1]
+
+
+def runs_arg(group: list[Unit]) -> list[str]:
+    """A group as ``--runs`` values: ``METHOD:SEED,SEED``."""
+    return [f"{m}:{','.join(map(str, its))}" for m, its in group]
+
+
+def parse_runs(values: list[str] | None, methods: list[str], seeds: int) -> dict[str, set[int]] | None:
+    """``--runs METHOD:SEED[,SEED…]`` → {method: seeds}; None without it. Each method must be one of ``methods``
+    and each seed below ``seeds``."""
+    if not values:
+        return None
+    out: dict[str, set[int]] = {}
+    for v in values:
+        method, sep, its = v.partition(":")
+        try:
+            chosen = {int(s) for s in its.split(",")} if sep and its else set()
+        except ValueError:
+            chosen = set()
+        if method not in methods or not chosen:
+            raise InputError(f"--runs {v!r}: expected METHOD:SEED[,SEED…] with METHOD one of --methods {methods}")
+        if max(chosen) >= seeds or min(chosen) < 0:
+            raise InputError(f"--runs {v!r}: seeds must lie in 0..{seeds - 1} (--seeds {seeds})")
+        out.setdefault(method, set()).update(chosen)
+    return out
+
+
+def worker_argv(args, group: list[Unit], threads: int) -> list[str]:
     """The ``icdc experiment`` command line of one worker: every option of the parent's (read off the verb's
-    own parser, so none can be forgotten), with its methods, one job, ``--resume`` and ``threads``."""
+    own parser, so none can be forgotten), with its methods and runs (``--runs``), one job, ``--resume`` and
+    ``threads``."""
     import argparse
 
     from icdc_ros.experiment.cli import add_arguments
 
     parser = argparse.ArgumentParser()
     add_arguments(parser)
-    own = {"methods": methods, "jobs": 1, "threads": threads, "resume": True, "report_only": False, "overwrite": False}
+    own = {"methods": [m for m, _ in group], "runs": runs_arg(group), "jobs": 1, "threads": threads, "resume": True, "report_only": False, "overwrite": False}
     argv = [sys.executable, "-m", "icdc_ros", "experiment"]
     for action in parser._actions:
         if not action.option_strings or action.dest == "help":
@@ -80,7 +139,7 @@ def units_done(run_dir: Path, methods: list[str], seeds: int) -> int:
     return sum(len(finished_seeds(run_dir, m, seeds)) for m in methods)
 
 
-def run_workers(args, groups: list[list[str]], run_dir: Path, poll_s: float = 10.0) -> list[int]:
+def run_workers(args, groups: list[list[Unit]], run_dir: Path, poll_s: float = 10.0) -> list[int]:
     """Start one worker per group, show progress over every (method, seed) run, wait for all; returns
     their exit codes. An interrupt (or any error here) terminates every worker before it propagates."""
     from tqdm import tqdm
@@ -91,7 +150,7 @@ def run_workers(args, groups: list[list[str]], run_dir: Path, poll_s: float = 10
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), ICDC_TORCH_THREADS=str(threads), PYTHONUNBUFFERED="1")
     procs: list[subprocess.Popen] = []
     files = []
-    methods = [m for g in groups for m in g]
+    methods = list(dict.fromkeys(m for g in groups for m, _ in g))
     try:
         for k, group in enumerate(groups):
             f = open(logs / f"job{k}.log", "ab")
@@ -99,7 +158,7 @@ def run_workers(args, groups: list[list[str]], run_dir: Path, poll_s: float = 10
             procs.append(subprocess.Popen(worker_argv(args, group, threads), stdout=f, stderr=subprocess.STDOUT,
                                           env=env, start_new_session=True))
             logger.info("experiment job %d (pid %d, %d thread(s)): %s → %s", k, procs[-1].pid, threads,
-                        " ".join(group), logs / f"job{k}.log")
+                        " ".join(runs_arg(group)), logs / f"job{k}.log")
         with tqdm(total=len(methods) * args.seeds, desc="experiment runs", unit="run",
                   initial=units_done(run_dir, methods, args.seeds)) as bar:
             while any(p.poll() is None for p in procs):
@@ -121,5 +180,6 @@ def run_workers(args, groups: list[list[str]], run_dir: Path, poll_s: float = 10
     codes = [p.returncode for p in procs]
     for k, (group, rc) in enumerate(zip(groups, codes)):
         if rc:
-            logger.error("experiment job %d (%s) exited %d: see %s", k, " ".join(group), rc, logs / f"job{k}.log")
+            logger.error("experiment job %d (%s) exited %d: see %s", k, " ".join(runs_arg(group)), rc,
+                         logs / f"job{k}.log")
     return codes

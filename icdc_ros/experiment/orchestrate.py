@@ -294,29 +294,40 @@ class Experiment:
             return evaluate_method(*args, **kw)   # cached: reading results is not benchmark time (--report-only)
         return self._timed("benchmark_s", evaluate_method, *args, **kw)
 
-    def shared_stages(self) -> None:
-        """The stages several methods use (the refined maps: the sparse source's points, the poses iCDC
-        renders at, the benchmark's poses without truth), run once before ``--jobs`` workers split the rest."""
+    def shared_stages(self, split: list[str] = ()) -> None:
+        """The stages several runs use, run once before ``--jobs`` workers split the rest: the refined maps (the
+        sparse source's points, the poses iCDC renders at, the benchmark's poses without truth), and the
+        training set (with the depth it is made from) of each method in ``split``, whose seeds several workers
+        run."""
         if {METHODS[m].source for m in self.methods} & {"sparse", "icdc"}:
             for place in self.train_places:
                 self.map_dir(place)
         if self.bench_poses != "truth":
             self.map_dir(self.test_place)
+        for source in dict.fromkeys(METHODS[m].source for m in split if METHODS[m].source is not None):
+            for place in self.train_places:
+                self.dataset(source, place)
 
-    def run(self, only_finished: bool = False, t0: float | None = None) -> dict:
+    def run(self, only_finished: bool = False, t0: float | None = None, share: dict[str, set[int]] | None = None) -> dict:
         """Every method × seed; the report is rewritten after each method (pending ones are listed), so an
         interrupted run still has a valid report of what finished, and ``--resume`` completes it. With
         ``only_finished`` (the ``--jobs`` parent assembling its workers' stages, ``--report-only``) nothing is
         computed: a method is reported over its finished seeds (``seeds_done`` says how many of how many when
-        not all) and listed as pending when none has finished. ``t0``: when this invocation began (its
-        ``elapsed_s``; default now)."""
+        not all) and listed as pending when none has finished. ``share`` ({method: seeds}, a ``--jobs``
+        worker's share): only those are computed; the report takes the other seeds that are already finished.
+        ``t0``: when this invocation began (its ``elapsed_s``; default now)."""
         t0 = time.time() if t0 is None else t0
         done: dict[str, dict] = {}
         order = sorted(self.methods, key=lambda m: METHODS[m].source == "icdc")  # NeRF-depth methods last
         report = {}
         partial: dict[str, str] = {}
         for method in order:
-            seeds = finished_seeds(self.run_dir, method, self.cfg.seeds) if only_finished else list(range(self.cfg.seeds))
+            if only_finished:
+                seeds = finished_seeds(self.run_dir, method, self.cfg.seeds)
+            elif share is not None:
+                seeds = sorted(set(share.get(method, ())) | set(finished_seeds(self.run_dir, method, self.cfg.seeds)))
+            else:
+                seeds = list(range(self.cfg.seeds))
             if not seeds:
                 continue
             runs = []
