@@ -47,11 +47,15 @@ def test_runs_are_parsed_and_checked():
             parse_runs([bad], methods, 3)
 
 
-def test_jobs_refused_below_one(synth_split_dir, tmp_path):
+def test_jobs_below_one_and_bad_runs_are_refused(synth_split_dir, tmp_path):
     from icdc_ros.cli import main
 
-    assert main(["experiment", "--bags", str(synth_split_dir / "bags"), "--out", str(tmp_path / "e"),
-                 "--methods", "r2d2_default", "--jobs", "0"]) == 2
+    base = ["experiment", "--bags", str(synth_split_dir / "bags"), "--out", str(tmp_path / "e"), "--methods", "r2d2_default"]
+    assert main(base + ["--jobs", "0"]) == 2
+    assert main(base + ["--runs", "r2d2_icdc:0"]) == 2                 # not one of --methods
+    assert main(base + ["--seeds", "2", "--runs", "r2d2_default:2"]) == 2   # no such seed
+    assert main(base + ["--runs", "r2d2_default:0", "--jobs", "2"]) == 2    # a share is one process's
+    assert not (tmp_path / "e").exists()   # refused before anything was written
 
 
 def test_assembling_lists_unfinished_methods_as_pending(synth_split_dir, tmp_path):

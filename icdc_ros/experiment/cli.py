@@ -67,6 +67,9 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--seeds must be >= 1")
     if args.jobs < 1:
         raise InputError("--jobs must be >= 1")
+    runs = parse_runs(args.runs, list(args.methods), args.seeds)
+    if runs is not None and (args.jobs > 1 or args.report_only):
+        raise InputError("--runs is one process's share of the runs: not with --jobs > 1 or --report-only")
     try:
         r2d2_options = json.loads(args.r2d2_options) if args.r2d2_options else {}
         nerf_config = json.loads(args.nerf_config) if args.nerf_config else {}
@@ -97,7 +100,6 @@ def run(args: argparse.Namespace) -> int:
     write_output_marker(out, "experiment")
     t0 = time.time()
     exp = Experiment(bags, out, cfg, root)
-    runs = parse_runs(args.runs, exp.methods, args.seeds)
     groups = partition(exp.methods, args.jobs, args.seeds) if exp.methods and not (args.report_only or runs) else []
     failed = False
     if len(groups) > 1:
