@@ -9,6 +9,9 @@ visibility test at max(5 cm, 1 % × z) as ``bench_sample_correspondences.py`` sc
 * ``--keep correct``: only the correct matches (the wrong ones and those without a true target removed);
 * ``--keep corrected``: every match that has a true target, moved onto it (the same pixels of I as the input,
   exact targets; matches without a true target removed);
+* ``--keep shuffled``: ``corrected``, then each pair's own error vectors (target − true target) put back on its
+  matches in a random order (seeded by the pair id): the same errors, by size and direction, no longer where the
+  NeRF made them (a control: noise of the same amount, decorrelated from the image);
 * ``--keep wrong``: only the wrong matches (for pictures and counts; not a training set anyone would want).
 
 Frames are copied as they are (their ``T_w_c`` stays the map's pose the set was generated at); a pair left with
@@ -23,6 +26,7 @@ complete or not at all). The experiment then trains on it by ``--resume`` in a r
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import shutil
 import sys
@@ -37,7 +41,7 @@ from icdc_ros.correspondence.generate import bag_frames
 from icdc_ros.evaluation.correspondence_quality import full_resolution_truth, true_targets
 from icdc_ros.utils import InputError, atomic_path, atomic_write_text, check_output_path, logger, setup_logging
 
-MODES = ("correct", "corrected", "wrong")
+MODES = ("correct", "corrected", "shuffled", "wrong")
 WITHIN_PX = 2.0
 
 
@@ -46,22 +50,25 @@ def truth_frames(bags: list[Path]) -> dict:
     return {f.name: f for b in bags for f in bag_frames(b, "ground_truth/pose", "ground_truth/depth")}
 
 
-def split_matches(matches: np.ndarray, truth_aflow: np.ndarray, mode: str) -> np.ndarray:
-    """Index of the matches ``mode`` keeps (in input order) and, for ``corrected``, their rows moved onto the truth:
-    returns (keep index, kept rows)."""
+def split_matches(matches: np.ndarray, truth_aflow: np.ndarray, mode: str,
+                  rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Index of the matches ``mode`` keeps (in input order) and their rows: for ``corrected`` moved onto the truth,
+    for ``shuffled`` onto the truth plus a permutation (``rng``) of their own error vectors."""
     err = match_errors(matches, truth_aflow)
     if mode == "correct":
         keep = np.flatnonzero(err <= WITHIN_PX)
     elif mode == "wrong":
         keep = np.flatnonzero(err > WITHIN_PX)
-    elif mode == "corrected":
+    elif mode in ("corrected", "shuffled"):
         keep = np.flatnonzero(np.isfinite(err))
     else:
         raise InputError(f"--keep must be one of {MODES}, got {mode!r}")
     rows = np.array(matches[keep], np.float32)
-    if mode == "corrected":
+    if mode in ("corrected", "shuffled"):
         xi, yi = np.rint(rows[:, 0]).astype(int), np.rint(rows[:, 1]).astype(int)
-        rows[:, 2:] = truth_aflow[yi, xi]
+        true = truth_aflow[yi, xi]
+        offset = rows[:, 2:] - true
+        rows[:, 2:] = true if mode == "corrected" else true + offset[(rng or np.random.default_rng(0)).permutation(len(rows))]
     return keep, rows
 
 
@@ -90,7 +97,8 @@ def split_dataset(data: Path, bags: list[Path], out: Path, mode: str, overwrite:
             fi, fj = frames[e["frame_i"]], frames[e["frame_j"]]
             aflow = true_targets(truth_of(fi), truth_of(fj), fi.camera.K, fj.camera.K, fi.T_w_c, fj.T_w_c,
                                  TRUTH_REL_DEPTH)
-            keep, rows = split_matches(z["matches"], aflow, mode)
+            rng = np.random.default_rng(int.from_bytes(hashlib.sha256(e["pair_id"].encode()).digest()[:8], "little"))
+            keep, rows = split_matches(z["matches"], aflow, mode, rng)
             kind = "intra" if e["intra"] else "cross"
             counts[f"{kind}_in"] += len(z["matches"])
             counts[f"{kind}_kept"] += len(rows)

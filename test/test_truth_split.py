@@ -28,6 +28,8 @@ def test_matches_are_split_by_their_true_target(script):
     keep, rows = script.split_matches(m, truth, "corrected")
     assert keep.tolist() == [0, 1] and np.array_equal(rows[:, :2], m[:2, :2])
     assert np.array_equal(rows[:, 2:], [[10, 11], [20, 21]])
+    keep, rows = script.split_matches(m, truth, "shuffled", np.random.default_rng(3))   # this rng swaps the two offsets
+    assert keep.tolist() == [0, 1] and np.allclose(rows[:, 2:], [[15, 11], [20.5, 21.5]])
 
 
 def moved(data_dir, reference) -> float:
