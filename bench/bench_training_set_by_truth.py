@@ -35,9 +35,11 @@ from pathlib import Path
 
 import numpy as np
 
+from bench_correspondences import memo_depth
 from bench_sample_correspondences import TRUTH_REL_DEPTH, match_errors
 from icdc_ros.correspondence.dataset import MANIFEST, write_pair
 from icdc_ros.correspondence.generate import bag_frames
+from icdc_ros.data.player import find_bags
 from icdc_ros.evaluation.correspondence_quality import full_resolution_truth, true_targets
 from icdc_ros.utils import InputError, atomic_path, atomic_write_text, check_output_path, logger, setup_logging
 
@@ -68,7 +70,9 @@ def split_matches(matches: np.ndarray, truth_aflow: np.ndarray, mode: str,
         xi, yi = np.rint(rows[:, 0]).astype(int), np.rint(rows[:, 1]).astype(int)
         true = truth_aflow[yi, xi]
         offset = rows[:, 2:] - true
-        rows[:, 2:] = true if mode == "corrected" else true + offset[(rng or np.random.default_rng(0)).permutation(len(rows))]
+        if mode == "shuffled":
+            true = true + offset[(rng or np.random.default_rng(0)).permutation(len(rows))]
+        rows[:, 2:] = true
     return keep, rows
 
 
@@ -86,8 +90,7 @@ def split_dataset(data: Path, bags: list[Path], out: Path, mode: str, overwrite:
     if missing:
         raise InputError(f"{len(missing)} frames of {data} have no true pose and depth in {[str(b) for b in bags]} "
                          f"(first: {missing[0]})")
-    depth: dict = {}
-    truth_of = lambda f: depth[f.name] if f.name in depth else depth.setdefault(f.name, full_resolution_truth(f))  # noqa: E731
+    truth_of = memo_depth(full_resolution_truth)   # each frame's full-resolution true depth, once
     counts: Counter = Counter()
     with atomic_path(out, "correspondences") as tmp:
         tmp.mkdir(parents=True)
@@ -132,9 +135,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--overwrite", action="store_true")
     args = ap.parse_args(argv)
     setup_logging()
-    bags = sorted(p for b in args.bags for p in ([b] if (b / "metadata.yaml").is_file() else b.iterdir())
-                  if (p / "metadata.yaml").is_file())
+    bags, errors = find_bags(args.bags)
     try:
+        if errors or not bags:
+            raise InputError("; ".join(errors) or f"no bags in {args.bags}")
         split_dataset(args.data, bags, args.out, args.keep, args.overwrite)
     except InputError as e:
         print(f"error: {e}", file=sys.stderr)

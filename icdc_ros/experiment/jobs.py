@@ -24,6 +24,7 @@ import os
 import subprocess
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 from icdc_ros.experiment.config import METHODS
@@ -35,13 +36,6 @@ from icdc_ros.utils import InputError, logger
 _COST_TRAINED, _COST_DEFAULT, _COST_RENDER = 3.0, 1.0, 1.0
 
 Unit = tuple[str, tuple[int, ...]]   # a method and the seeds of it one worker runs
-
-
-def method_cost(method: str, seeds: int) -> float:
-    m = METHODS[method]
-    if m.source is None:
-        return _COST_DEFAULT + 0.3 * (seeds - 1)
-    return _COST_TRAINED * seeds + (_COST_RENDER if m.source == "icdc" else 0.0)
 
 
 def units_of(methods: list[str], seeds: int) -> list[Unit]:
@@ -57,9 +51,15 @@ def units_of(methods: list[str], seeds: int) -> list[Unit]:
 
 def unit_cost(unit: Unit, seeds: int) -> float:
     method, its = unit
-    if METHODS[method].source is None:
-        return method_cost(method, seeds)
-    return _COST_TRAINED * len(its) + (_COST_RENDER if METHODS[method].source == "icdc" and 0 in its else 0.0)
+    m = METHODS[method]
+    if m.source is None:
+        return _COST_DEFAULT + 0.3 * (seeds - 1)
+    return _COST_TRAINED * len(its) + (_COST_RENDER if m.source == "icdc" and 0 in its else 0.0)
+
+
+def method_cost(method: str, seeds: int) -> float:
+    """All of a method's units together."""
+    return sum(unit_cost(u, seeds) for u in units_of([method], seeds))
 
 
 def partition(methods: list[str], jobs: int, seeds: int) -> list[list[Unit]]:
@@ -79,10 +79,7 @@ def partition(methods: list[str], jobs: int, seeds: int) -> list[list[Unit]]:
 
 def split_methods(groups: list[list[Unit]]) -> list[str]:
     """The methods whose seeds more than one group runs (their training set is built before the workers)."""
-    owners: dict[str, int] = {}
-    for g in groups:
-        for m, _ in g:
-            owners[m] = owners.get(m, 0) + 1
+    owners = Counter(m for g in groups for m, _ in g)
     return [m for m, n in owners.items() if n > 1]
 
 
@@ -121,7 +118,8 @@ def worker_argv(args, group: list[Unit], threads: int) -> list[str]:
 
     parser = argparse.ArgumentParser()
     add_arguments(parser)
-    own = {"methods": [m for m, _ in group], "runs": runs_arg(group), "jobs": 1, "threads": threads, "resume": True, "report_only": False, "overwrite": False}
+    own = {"methods": [m for m, _ in group], "runs": runs_arg(group), "jobs": 1, "threads": threads, "resume": True,
+           "report_only": False, "overwrite": False}
     argv = [sys.executable, "-m", "icdc_ros", "experiment"]
     for action in parser._actions:
         if not action.option_strings or action.dest == "help":
